@@ -1,0 +1,11 @@
+# Synthetic forest bags written by `forest-slam synth`. The calibration comes from the
+# `<name>.calib.yaml` written beside each bag (found automatically by `forest-slam run`).
+name: synthetic
+mode: stereo
+dataset:
+  left_topic: /dalsa_rgb/left/image_raw
+  right_topic: /dalsa_rgb/right/image_raw
+  gt_topic: /gt_poses
+  lidar_topic: null
+eval:
+  rpe_segment_m: auto

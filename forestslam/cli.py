@@ -1,0 +1,57 @@
+"""The `forest-slam` command line: thin subcommands that parse, call the library and print.
+
+Each subcommand lives in `forestslam/commands/<name>.py` with `add_parser(subparsers)`, which
+registers its arguments and sets `func` to a function taking the parsed args and returning an exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# module name in forestslam.commands, in the order `--help` lists them
+COMMANDS = ["synth", "run", "eval", "map_eval", "match_eval", "ablate", "leaderboard", "weights", "demo", "info"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="forest-slam",
+        description="Stereo visual SLAM for forests: learned features, GTSAM bundle adjustment, "
+                    "loop closure, Open3D maps, BotanicGarden-protocol evaluation.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"forestslam.commands.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"forestslam.commands.{name}":
+                continue  # command not built yet
+            raise
+        mod.add_parser(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from forestslam.errors import user_error_types
+
+    try:
+        return int(args.func(args) or 0)
+    except user_error_types() as e:
+        print(f"forest-slam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

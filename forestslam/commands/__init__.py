@@ -1,0 +1,1 @@
+"""Subcommands of the `forest-slam` CLI, one module each."""

@@ -1,0 +1,96 @@
+"""SE(3) and camera geometry helpers: the one place for rigid transforms, projection and quaternions.
+
+Conventions (DESIGN.md): `T_a_b` is a 4x4 matrix mapping points in frame b to frame a;
+camera frames are OpenCV (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Build a 4x4 transform from a 3x3 rotation and a 3-vector translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=float).reshape(3)
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (exact, without a general matrix inverse)."""
+    R = T[:3, :3]
+    t = T[:3, 3]
+    Ti = np.eye(4)
+    Ti[:3, :3] = R.T
+    Ti[:3, 3] = -R.T @ t
+    return Ti
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Map (N,3) points from frame b to frame a."""
+    points_b = np.asarray(points_b, dtype=float).reshape(-1, 3)
+    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def project(K: np.ndarray, points_c: np.ndarray) -> np.ndarray:
+    """Pinhole projection of (N,3) camera-frame points to (N,2) pixels (no distortion)."""
+    p = np.asarray(points_c, dtype=float).reshape(-1, 3)
+    uv = p[:, :2] / p[:, 2:3]
+    return uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+
+
+def back_project(K: np.ndarray, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """(N,2) pixels with (N,) depths (z) to (N,3) camera-frame points."""
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    z = np.asarray(depth, dtype=float).reshape(-1)
+    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=1)
+
+
+def quat_xyzw_to_R(q: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat(np.asarray(q, dtype=float)).as_matrix()
+
+
+def R_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
+
+
+def T_from_tum_row(row: np.ndarray) -> np.ndarray:
+    """TUM row (tx ty tz qx qy qz qw), without the stamp, to a 4x4 transform."""
+    row = np.asarray(row, dtype=float)
+    return make_T(quat_xyzw_to_R(row[3:7]), row[0:3])
+
+
+def T_to_tum_row(T: np.ndarray) -> np.ndarray:
+    """4x4 transform to (tx ty tz qx qy qz qw)."""
+    return np.concatenate([T[:3, 3], R_to_quat_xyzw(T[:3, :3])])
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of a rotation matrix in degrees (robust near 0 and 180)."""
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) difference between two poses."""
+    d = inv_T(T_a) @ T_b
+    return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
+    """Linear translation + SLERP rotation between two poses, alpha in [0, 1]."""
+    from scipy.spatial.transform import Slerp
+
+    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
+    R = Slerp([0.0, 1.0], rots)([alpha]).as_matrix()[0]
+    t = (1.0 - alpha) * T0[:3, 3] + alpha * T1[:3, 3]
+    return make_T(R, t)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = np.asarray(v, dtype=float).reshape(3)
+    return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])

@@ -1,0 +1,1 @@
+"""Loop closure: place recognition over keyframes and matcher-verified loop candidates."""
