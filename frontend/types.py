@@ -151,6 +151,7 @@ class FrameResult:
     ref_kf_id: int | None = None
     T_kf_c: np.ndarray | None = None
     keyframe: Keyframe | None = None
+    disparity: np.ndarray | None = None   # HxW float32 (NaN invalid) of this frame, when computed; transient
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
