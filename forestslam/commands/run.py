@@ -1,0 +1,116 @@
+"""`forest-slam run`: one sequence (bag or image folder) to trajectories, map, metrics and report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from forestslam.errors import UserError
+
+
+def add_common_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", type=Path, help="YAML config (default: built-in defaults)")
+    p.add_argument("--features", help="feature front end, e.g. aliked+lightglue, superpoint+superglue, orb+bf")
+    p.add_argument("--mode", choices=["stereo", "mono"])
+    p.add_argument("--loop", choices=["on", "off"], help="loop closing (off: odometry + BA only)")
+    p.add_argument("--blur", type=int, help="motion-blur kernel size applied to both images (ablation)")
+    p.add_argument("--max-frames", type=int, help="read at most this many stereo pairs")
+    p.add_argument("--device", help="auto | cpu | cuda")
+    p.add_argument("--calib", type=Path, help="calibration YAML (default: config, or <bag>.calib.yaml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set features.max_keypoints=2048 (repeatable)")
+
+
+def config_from_args(args: argparse.Namespace):
+    from forestslam.config import load_config
+
+    overrides = list(args.set or [])
+    if args.features:
+        overrides.append(f"features.name={args.features}")
+    if args.mode:
+        overrides.append(f"mode={args.mode}")
+    if args.loop:
+        overrides.append(f"loop.enabled={'true' if args.loop == 'on' else 'false'}")
+    if args.blur is not None:
+        overrides.append(f"degradation.blur_kernel={args.blur}")
+    if args.max_frames is not None:
+        overrides.append(f"dataset.max_frames={args.max_frames}")
+    if args.device:
+        overrides.append(f"device={args.device}")
+    return load_config(args.config, overrides)
+
+
+def _fmt(v: Any, nd: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def summary_table(metrics: dict[str, Any]) -> str:
+    """Markdown table, one row per trajectory (odometry-only, BA-only, full SLAM)."""
+    labels = {"odometry": "odometry only (baseline)", "ba": "BA only", "slam": "full SLAM (BA + loops)"}
+    rows = ["| trajectory | median RPE % | mean RPE % | ATE RMSE m | ATE % of path |",
+            "| --- | --- | --- | --- | --- |"]
+    trajs = metrics.get("trajectories") or {}
+    for name in ("odometry", "ba", "slam"):
+        m = trajs.get(name)
+        if m is None:
+            continue
+        ate = m.get("ate_rmse_m")
+        length = m.get("path_length_m") or 0.0
+        pct = 100.0 * ate / length if (ate is not None and length) else None
+        rows.append(f"| {labels[name]} | {_fmt(m.get('rpe_median_pct'))} | {_fmt(m.get('rpe_mean_pct'))} | "
+                    f"{_fmt(ate, 4)} | {_fmt(pct)} |")
+    return "\n".join(rows)
+
+
+def print_summary(metrics: dict[str, Any], out: Path) -> None:
+    print(f"sequence: {metrics.get('sequence')}  features: {metrics.get('features')}  mode: {metrics.get('mode')}")
+    print(f"frames: {metrics.get('frames')}  keyframes: {metrics.get('keyframes')}  "
+          f"tracking: {metrics.get('tracking')}")
+    if "rpe_segment_m" in metrics:
+        print(f"RPE segment: {metrics['rpe_segment_m']:g} m")
+        print(summary_table(metrics))
+    else:
+        print("(no ground truth in this sequence: trajectories not evaluated)")
+    lp = metrics.get("loop")
+    if lp:
+        keys = ("queries", "candidates", "verified", "accepted")
+        print("loops: " + ", ".join(f"{k} {lp.get(k)}" for k in keys if k in lp)
+              + (f", ground truth {lp['ground_truth']}" if lp.get("ground_truth") else ""))
+    mp = (metrics.get("map") or {}).get("eval")
+    if mp:
+        for name, m in mp.items():
+            acc = m.get("accuracy_median_m")
+            f10 = (m.get("fscore") or {}).get("0.1") if isinstance(m.get("fscore"), dict) else m.get("fscore_10cm")
+            print(f"map ({name}): accuracy median {_fmt(acc, 4)} m, F-score@10cm {_fmt(f10)}")
+    t = metrics.get("timings", {})
+    if "total_s" in t:
+        print(f"time: {t['total_s']:.1f} s ({t.get('fps', 0):.2f} frames/s)")
+    print(f"outputs: {out}")
+    if (out / "report.html").is_file():
+        print(f"report: {(out / 'report.html').resolve()}")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from forestslam.pipeline import run_sequence
+
+    if not args.bag.exists():
+        raise UserError(f"sequence not found: {args.bag}")
+    cfg = config_from_args(args)
+    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, calibration_file=args.calib)
+    print_summary(metrics, args.out)
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run SLAM on a bag or image folder: trajectories, map, metrics, report",
+                       description="Run the pipeline on one sequence and write everything into --out.")
+    p.add_argument("--bag", "-b", type=Path, required=True, help="ROS1/ROS2 bag or image folder")
+    p.add_argument("--out", "-o", type=Path, required=True, help="output folder")
+    add_common_run_args(p)
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_run)

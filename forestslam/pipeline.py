@@ -1,0 +1,493 @@
+"""The batch run: one sequence in, an optimised trajectory, a map, metrics and a report out.
+
+Data flow (DESIGN.md): raw StereoFrame -> degradation (ablations) -> rectification -> Tracker
+-> keyframes -> {back end (local BA), loop closing (-> loop factors, global optimisation),
+mapping (per-keyframe clouds)}; at the end the back end's poses re-anchor every frame, the
+map is fused, trajectories are evaluated against the ground truth and a report is written.
+
+Every run computes, from the same front-end output, the odometry-only baseline (the original
+Forest SLAM system), the BA-only trajectory (a second back end that never sees loops) and, with
+loop closing on, the full SLAM trajectory.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import resource
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from forestslam.calibration import StereoCalibration
+from forestslam.config import Config, dump_config, read_yaml, CalibrationConfig
+from forestslam.errors import UserError
+from forestslam.trajectory import Trajectory
+from frontend.geometry import inv_T, pose_error
+from frontend.io import write_text_atomic
+from frontend.types import FrameResult, Keyframe
+
+log = logging.getLogger("forestslam.pipeline")
+
+TRAJECTORY_FILES = {
+    "odometry": "trajectory_odometry.tum",
+    "ba": "trajectory_ba.tum",
+    "slam": "trajectory_slam.tum",
+}
+
+
+def _stats_ms(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"median": float("nan"), "p95": float("nan"), "max": float("nan"), "n": 0}
+    a = np.asarray(values, dtype=float)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()), "n": int(a.size)}
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if hasattr(o, "__dataclass_fields__"):
+        from dataclasses import asdict
+
+        return asdict(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    text = json.dumps(data, indent=2, default=_json_default, allow_nan=True)
+    write_text_atomic(path, text + "\n")
+
+
+def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | None = None) -> StereoCalibration | None:
+    """Calibration from an explicit file, else the config, else `<stem>.calib.yaml` beside the sequence."""
+    if calibration_file is not None:
+        data = read_yaml(calibration_file)
+        return StereoCalibration.from_config(CalibrationConfig.model_validate(data.get("calibration", data)))
+    if cfg.calibration is not None:
+        return StereoCalibration.from_config(cfg.calibration)
+    return None  # the sequence reader looks beside the bag
+
+
+def find_gt_map(cfg: Config, sequence_path: Path) -> Path | None:
+    if cfg.eval.gt_map:
+        p = Path(cfg.eval.gt_map)
+        if not p.is_file():
+            raise UserError(f"eval.gt_map: ground-truth map not found: {p}")
+        return p
+    p = sequence_path
+    cand = p.with_name(p.stem + ".gt_map.ply") if p.suffix else p / "gt_map.ply"
+    return cand if cand.is_file() else None
+
+
+class _RunLog:
+    """Attach a file handler writing the run's log into the output folder for the run's duration."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.handler = logging.FileHandler(path, mode="w")
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        self.handler.setLevel(logging.DEBUG)
+
+    def __enter__(self):
+        root = logging.getLogger()
+        root.addHandler(self.handler)
+        if root.level > logging.INFO or root.level == logging.NOTSET:
+            root.setLevel(logging.INFO)
+        return self
+
+    def __exit__(self, *exc):
+        logging.getLogger().removeHandler(self.handler)
+        self.handler.close()
+
+
+@dataclass
+class _FrameRecord:
+    index: int
+    stamp: float
+    T_w_c: np.ndarray       # odometry pose (rectified left camera)
+    ref_kf_id: int | None
+    T_kf_c: np.ndarray | None
+    status: str
+
+
+@dataclass
+class RunState:
+    frames: list[_FrameRecord] = field(default_factory=list)
+    kf_stamps: dict[int, float] = field(default_factory=dict)
+    kf_frame_index: dict[int, int] = field(default_factory=dict)
+    kf_odometry: dict[int, np.ndarray] = field(default_factory=dict)
+    timings: dict[str, list[float]] = field(default_factory=dict)
+    loops: list[dict[str, Any]] = field(default_factory=list)
+
+    def time(self, key: str, ms: float) -> None:
+        self.timings.setdefault(key, []).append(ms)
+
+
+def anchored_trajectory(state: RunState, kf_poses: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame's pose from its reference keyframe's optimised pose and the front-end relative pose."""
+    stamps, poses = [], []
+    for fr in state.frames:
+        if fr.ref_kf_id is not None and fr.ref_kf_id in kf_poses and fr.T_kf_c is not None:
+            T = kf_poses[fr.ref_kf_id] @ fr.T_kf_c
+        elif fr.ref_kf_id is not None and fr.ref_kf_id in kf_poses and fr.ref_kf_id in state.kf_odometry:
+            T = kf_poses[fr.ref_kf_id] @ inv_T(state.kf_odometry[fr.ref_kf_id]) @ fr.T_w_c
+        else:
+            T = fr.T_w_c
+        stamps.append(fr.stamp)
+        poses.append(T)
+    return np.asarray(stamps), np.stack(poses) if poses else np.zeros((0, 4, 4))
+
+
+def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, accepted: list[dict[str, Any]],
+                       cfg: Config) -> dict[str, Any] | None:
+    """Which accepted loops are true revisits, and how many true revisits were found."""
+    if gt_cam is None or not state.kf_stamps:
+        return None
+    ids = sorted(state.kf_stamps)
+    stamps = np.array([state.kf_stamps[i] for i in ids])
+    gt_kf, covered = gt_cam.interpolate(stamps)
+    if not covered.all():
+        ids = [i for i, c in zip(ids, covered) if c]
+        stamps = stamps[covered]
+    P = {i: T for i, T in zip(ids, gt_kf.poses)}
+    dmax, amax = cfg.eval.revisit_max_dist_m, cfg.eval.revisit_max_angle_deg
+
+    def is_revisit(i: int, j: int) -> bool:
+        if i not in P or j not in P:
+            return False
+        d, a = pose_error(P[i], P[j])
+        return d <= dmax and a <= amax
+
+    true_acc = sum(1 for lp in accepted if is_revisit(lp["i"], lp["j"]))
+    # a query keyframe j is a true revisit when an earlier keyframe outside the loop closer's
+    # exclusion window is within the thresholds
+    excl_n, excl_s = cfg.loop.exclude_recent_kf, cfg.loop.exclude_recent_s
+    revisit_queries = []
+    pos = np.stack([P[i][:3, 3] for i in ids]) if ids else np.zeros((0, 3))
+    for k, j in enumerate(ids):
+        for m in range(k):
+            i = ids[m]
+            if k - m <= excl_n or stamps[k] - stamps[m] <= excl_s:
+                continue
+            if np.linalg.norm(pos[k] - pos[m]) <= dmax and is_revisit(i, j):
+                revisit_queries.append(j)
+                break
+    found = {lp["j"] for lp in accepted}
+    # a revisit counts as found when a loop was accepted for it or for a keyframe within 2 of it
+    n_found = sum(1 for j in revisit_queries if any(abs(j - f) <= 2 for f in found))
+    return {"accepted_true": true_acc, "accepted_false": len(accepted) - true_acc,
+            "true_revisit_keyframes": len(revisit_queries), "true_revisit_keyframes_found": n_found,
+            "thresholds": {"max_dist_m": dmax, "max_angle_deg": amax}}
+
+
+def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
+                 calibration_file: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`."""
+    bag = Path(bag)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "config.yaml", dump_config(cfg))
+    with _RunLog(out / "run.log"):
+        try:
+            return _run(cfg, bag, out, progress, Path(calibration_file) if calibration_file else None)
+        except Exception:
+            log.exception("run failed")
+            raise
+
+
+def _make_frontend(cfg: Config):
+    from frontend.features import create_frontend
+
+    fcfg = cfg.features
+    if cfg.device != "auto" and fcfg.device == "auto":
+        fcfg = fcfg.model_copy(update={"device": cfg.device})
+    return create_frontend(fcfg)
+
+
+def _run(cfg: Config, bag: Path, out: Path, progress: bool, calibration_file: Path | None) -> dict[str, Any]:
+    from forestslam.sequence import open_sequence
+    from frontend.degrade import apply_degradation
+
+    t_start = time.perf_counter()
+    calib = find_calibration(cfg, bag, calibration_file)
+    seq = open_sequence(bag, cfg.dataset, calibration=calib)
+    calib = seq.calibration
+    if calib is None:
+        raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
+                        f"or put {bag.stem}.calib.yaml beside the bag")
+    camera = calib.rectified_camera
+    T_left_rect = calib.T_left_rectleft          # rectified left camera in the raw left camera
+    T_rect_left = inv_T(T_left_rect)
+    log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
+             camera.height, cfg.features.name, cfg.mode)
+
+    fe = _make_frontend(cfg)
+    stereo_mode = cfg.mode == "stereo"
+    if stereo_mode:
+        from frontend.tracker import Tracker
+
+        tracker = Tracker(fe, camera, cfg.stereo, cfg.odometry)
+    else:
+        from frontend.mono import MonoTracker
+
+        tracker = MonoTracker(fe, camera.K, cfg.odometry)
+
+    use_backend = stereo_mode and cfg.backend.enabled
+    use_loop = use_backend and cfg.loop.enabled
+    use_map = stereo_mode and cfg.mapping.enabled
+    backend = backend_ba = closer = builder = stereo_for_map = None
+    if use_backend:
+        from backend import Backend
+
+        backend = Backend(cfg.backend, camera)
+        if use_loop:
+            backend_ba = Backend(cfg.backend, camera)   # the BA-only comparison: never sees a loop
+            from loop.closer import LoopCloser
+
+            closer = LoopCloser(cfg.loop, fe, camera, cfg.odometry)
+    if use_map:
+        from mapping.cloud import keyframe_cloud
+        from mapping.fusion import MapBuilder
+        from frontend.stereo import StereoMatcher
+
+        builder = MapBuilder(cfg.mapping)
+        stereo_for_map = StereoMatcher(cfg.stereo, camera)
+
+    state = RunState()
+    n_total = len(seq)
+    bar = tqdm(total=n_total, desc="forest-slam", unit="frame", disable=not progress, dynamic_ncols=True)
+    last_kf_id = None
+    for frame in seq:
+        t0 = time.perf_counter()
+        frame = apply_degradation(frame, cfg.degradation)
+        frame = calib.rectify(frame)
+        state.time("rectify_ms", (time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        res: FrameResult = tracker.track(frame)
+        state.time("track_ms", (time.perf_counter() - t0) * 1e3)
+        for k, v in res.timings_ms.items():
+            state.time(f"frontend_{k}_ms", v)
+        state.frames.append(_FrameRecord(res.index, res.stamp, res.T_w_c.copy(), res.ref_kf_id,
+                                         None if res.T_kf_c is None else res.T_kf_c.copy(), res.status))
+        kf: Keyframe | None = res.keyframe
+        if kf is not None:
+            last_kf_id = kf.id
+            state.kf_stamps[kf.id] = kf.stamp
+            state.kf_frame_index[kf.id] = kf.frame_index
+            state.kf_odometry[kf.id] = kf.T_w_c.copy()
+            if builder is not None:
+                t0 = time.perf_counter()
+                disp = res.disparity
+                if disp is None:
+                    disp = stereo_for_map.compute_disparity(frame.left, frame.right)
+                builder.add(kf.id, keyframe_cloud(frame.left, disp, camera, cfg.mapping))
+                state.time("map_insert_ms", (time.perf_counter() - t0) * 1e3)
+            if backend is not None:
+                t0 = time.perf_counter()
+                backend.add_keyframe(kf)
+                state.time("local_ba_total_ms", (time.perf_counter() - t0) * 1e3)
+            if backend_ba is not None:
+                backend_ba.add_keyframe(kf)
+            if closer is not None:
+                t0 = time.perf_counter()
+                est = backend.keyframe_poses().get(kf.id) if backend is not None else kf.T_w_c
+                constraints = closer.process(kf, est)
+                state.time("loop_total_ms", (time.perf_counter() - t0) * 1e3)
+                for c in constraints:
+                    backend.add_loop(c.i, c.j, c.T_i_j)
+                    state.loops.append({"i": c.i, "j": c.j, "n_inliers": c.n_inliers,
+                                        "inlier_ratio": c.inlier_ratio, "reproj_error_px": c.reproj_error_px})
+                if constraints:
+                    t0 = time.perf_counter()
+                    backend.optimize_global()
+                    state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
+            # the keyframe packet is owned by the stages now; drop image-sized data
+        res.disparity = None
+        bar.update(1)
+        bar.set_postfix(kf=len(state.kf_stamps), loops=len(state.loops), status=res.status, refresh=False)
+    bar.close()
+    if not state.frames:
+        raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
+
+    # --- final optimisation and trajectories ------------------------------------------------
+    trajectories: dict[str, Trajectory] = {}
+    stamps = np.array([f.stamp for f in state.frames])
+    odo = np.stack([f.T_w_c for f in state.frames])
+    trajectories["odometry"] = Trajectory(stamps, odo, "left_camera")
+    kf_poses_by_name: dict[str, dict[int, np.ndarray]] = {"odometry": dict(state.kf_odometry)}
+    for name, be in (("ba", backend_ba if use_loop else backend), ("slam", backend if use_loop else None)):
+        if be is None:
+            continue
+        t0 = time.perf_counter()
+        be.optimize_global()
+        state.time(f"final_global_opt_{name}_ms", (time.perf_counter() - t0) * 1e3)
+        kf_poses = be.keyframe_poses()
+        kf_poses_by_name[name] = kf_poses
+        s, P = anchored_trajectory(state, kf_poses)
+        trajectories[name] = Trajectory(s, P, "left_camera")
+    # report the physical (raw) left camera: T_w_left = T_w_rect @ T_rect_left, world = first rectified frame
+    cam_traj = {k: t.transformed(T_right=T_rect_left, frame="left_camera") for k, t in trajectories.items()}
+    for name, traj in cam_traj.items():
+        traj.comment = [f"forest-slam {name} trajectory of the left camera (OpenCV frame), "
+                        f"sequence {bag.name}, features {cfg.features.name}, mode {cfg.mode}"]
+        traj.write_tum(out / TRAJECTORY_FILES[name])
+    best = "slam" if "slam" in cam_traj else ("ba" if "ba" in cam_traj else "odometry")
+    if best != "odometry":
+        cam_traj[best].write_tum(out / "trajectory_optimised.tum")
+
+    # --- metrics ------------------------------------------------------------------------------
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    metrics: dict[str, Any] = {
+        "sequence": str(bag), "features": cfg.features.name, "mode": cfg.mode,
+        "frames": len(state.frames), "keyframes": len(state.kf_stamps),
+        "tracking": dict(getattr(tracker, "stats", {})),
+        "best_trajectory": best,
+        "unpaired": dict(getattr(seq, "stats", {})),
+    }
+    if backend is not None:
+        metrics["backend"] = backend.metrics()
+        if backend_ba is not None:
+            metrics["backend_ba_only"] = backend_ba.metrics()
+    if closer is not None:
+        lm = closer.metrics()
+        lm["accepted_loops"] = state.loops
+        metrics["loop"] = lm
+    gt = seq.ground_truth
+    if gt is not None:
+        from forestslam.evaluation import evaluate, segment_length
+
+        seg = segment_length(gt.path_length(), cfg.eval)
+        metrics["rpe_segment_m"] = seg
+        metrics["trajectories"] = {}
+        for name, traj in cam_traj.items():
+            m = evaluate(traj, gt, segment_m=seg, mono=cfg.mode == "mono", name=name)
+            metrics["trajectories"][name] = m
+        if closer is not None:
+            metrics["loop"]["ground_truth"] = _loop_ground_truth(state, gt.transformed(T_right=T_left_rect),
+                                                                  state.loops, cfg)
+    # --- map -----------------------------------------------------------------------------------
+    if builder is not None:
+        t0 = time.perf_counter()
+        metrics["map"] = _write_maps(cfg, builder, kf_poses_by_name, best, out, bag, cam_traj, gt)
+        state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
+    metrics["timings"] = {k: _stats_ms(v) for k, v in state.timings.items()}
+    metrics["timings"]["total_s"] = time.perf_counter() - t_start
+    metrics["timings"]["fps"] = len(state.frames) / max(metrics["timings"]["total_s"], 1e-9)
+    metrics["peak_rss_mb"] = max(peak_rss_mb, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+    _write_plots(out, cam_traj, gt, state, metrics)
+    write_json(out / "metrics.json", metrics)
+    try:
+        from forestslam.report import write_report
+
+        write_report(out)
+    except Exception:  # the report is a view of what is written; a failure there must not lose the run
+        log.exception("writing report.html failed")
+    log.info("run finished in %.1f s: %s", metrics["timings"]["total_s"], out)
+    return json.loads(json.dumps(metrics, default=_json_default))
+
+
+def alignment_transform(est: Trajectory, gt: Trajectory) -> np.ndarray:
+    """SE(3) Umeyama alignment T_gt_est of the estimate's positions onto the ground truth at common stamps."""
+    from evo.core.geometry import umeyama_alignment
+
+    gt_i, covered = gt.interpolate(est.stamps)
+    x = est.positions[covered]
+    y = gt_i.positions
+    if len(x) < 3:
+        return np.eye(4)
+    r, t, _ = umeyama_alignment(x.T, y.T, False)
+    T = np.eye(4)
+    T[:3, :3] = r
+    T[:3, 3] = t
+    return T
+
+
+def _write_maps(cfg: Config, builder, kf_poses_by_name: dict[str, dict[int, np.ndarray]], best: str, out: Path,
+                bag: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None) -> dict[str, Any]:
+    """Fuse the keyframe clouds with the best and the odometry-only poses; write PLYs, slam.bag,
+    the top-down picture, and compare with the ground-truth scan when there is one.
+
+    Keyframe clouds are in their rectified left camera frame and keyframe poses map that frame into
+    the run's world (the first rectified left camera), the same world as the trajectories."""
+    from mapping.fusion import write_ply
+
+    result: dict[str, Any] = {}
+    maps = {}
+    names = [(best, "map.ply")] + ([("odometry", "map_odometry.ply")] if best != "odometry" else [])
+    for name, fname in names:
+        pcd = builder.fuse(kf_poses_by_name[name])
+        write_ply(out / fname, pcd)
+        maps[name] = pcd
+        result[f"{name}_points"] = len(pcd.points)
+    best_pcd = maps[best]
+    best_pts = np.asarray(best_pcd.points)
+    best_rgb = (np.asarray(best_pcd.colors) * 255).round().astype(np.uint8)
+    if cfg.mapping.write_bag:
+        from mapping.rosout import write_slam_bag
+
+        write_slam_bag(out / "slam.bag", {k: (t.stamps, t.poses) for k, t in cam_traj.items()}, best_pts, best_rgb)
+    T_gt_est = alignment_transform(cam_traj[best], gt) if gt is not None else None
+    try:
+        from mapping.plots import top_down
+
+        gt_est = None if gt is None else gt.transformed(T_left=inv_T(T_gt_est)).positions
+        top_down(out / "map_topdown.png", best_pts, best_rgb, {k: t.positions for k, t in cam_traj.items()},
+                 gt=gt_est)
+    except Exception:
+        log.exception("map picture failed")
+    gt_map = find_gt_map(cfg, bag)
+    if gt_map is not None and gt is not None:
+        result["eval"] = _evaluate_maps(cfg, maps, gt_map, cam_traj, gt, out, best)
+    elif gt_map is None:
+        log.info("no ground-truth map for %s (set eval.gt_map): map not evaluated", bag)
+    return result
+
+
+def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, gt: Trajectory, out: Path, best: str) -> dict[str, Any]:
+    """Compare maps with the ground-truth scan. Each map lives in its estimate's world; the
+    transform into the scan's world is the SE(3) alignment of that trajectory to the ground truth
+    (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>)."""
+    import open3d as o3d
+    from mapping.evaluate import evaluate_map, error_image
+
+    gt_pcd = o3d.io.read_point_cloud(str(gt_map))
+    gt_pts = np.asarray(gt_pcd.points)
+    if gt_pts.size == 0:
+        raise UserError(f"{gt_map}: ground-truth map has no points")
+    res = {}
+    for name, pcd in maps.items():
+        traj = cam_traj[name]
+        T_gt_est = alignment_transform(traj, gt)
+        if cfg.eval.T_gt_world is not None:
+            T_gt_est = np.asarray(cfg.eval.T_gt_world) @ T_gt_est
+        obs = traj.transformed(T_left=T_gt_est).positions
+        res[name] = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est, observed_positions=obs,
+                                 max_range=cfg.mapping.max_depth_m)
+        if name == best:
+            try:
+                error_image(out / "map_error.png", np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est)
+            except Exception:
+                log.exception("map error picture failed")
+    return res
+
+
+def _write_plots(out: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, state: RunState,
+                 metrics: dict[str, Any]) -> None:
+    try:
+        from forestslam import plots
+    except ImportError:
+        return
+    try:
+        plots.plot_run(out, cam_traj, gt, loops=[(lp["i"], lp["j"]) for lp in state.loops],
+                       kf_frame_index=state.kf_frame_index, metrics=metrics)
+    except Exception:
+        log.exception("plots failed")

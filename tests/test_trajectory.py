@@ -1,0 +1,46 @@
+"""Trajectory: TUM round trip, header frame, evo conversion, interpolation."""
+
+import numpy as np
+import pytest
+
+from forestslam.trajectory import Trajectory, TrajectoryError
+from frontend.geometry import make_T, pose_error
+from scipy.spatial.transform import Rotation
+
+
+def _traj(n=20):
+    stamps = 100.0 + 0.1 * np.arange(n)
+    poses = np.stack([make_T(Rotation.from_euler("z", 3 * i, degrees=True).as_matrix(), [0.1 * i, 0.02 * i, 0.0])
+                      for i in range(n)])
+    return Trajectory(stamps, poses, "body")
+
+
+def test_tum_round_trip_keeps_frame_and_poses(tmp_path):
+    t = _traj()
+    p = tmp_path / "t.tum"
+    t.write_tum(p)
+    assert p.read_text().startswith("# frame: body")
+    r = Trajectory.read_tum(p)
+    assert r.frame == "body"
+    np.testing.assert_allclose(r.stamps, t.stamps)
+    np.testing.assert_allclose(r.poses, t.poses, atol=1e-8)
+    e = r.to_evo()
+    back = Trajectory.from_evo(e, "body")
+    np.testing.assert_allclose(back.poses, t.poses, atol=1e-8)
+
+
+def test_interpolation_halfway_and_outside():
+    t = _traj()
+    s = np.array([99.0, 100.05, 101.0])
+    it, covered = t.interpolate(s)
+    assert covered.tolist() == [False, True, True]
+    expected = make_T(Rotation.from_euler("z", 1.5, degrees=True).as_matrix(), [0.05, 0.01, 0.0])
+    d, a = pose_error(it.poses[0], expected)
+    assert d < 1e-9 and a < 1e-6
+
+
+def test_bad_tum_line_names_file_and_line(tmp_path):
+    p = tmp_path / "bad.tum"
+    p.write_text("1 2 3\n")
+    with pytest.raises(TrajectoryError, match=r"bad.tum:1"):
+        Trajectory.read_tum(p)
