@@ -1,0 +1,92 @@
+"""`forest-slam ablate`: features x motion blur grid on one or more bags (the original's Table 5.4)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DEFAULT_FEATURES = "orb+bf,superpoint+superglue,aliked+lightglue"
+
+
+def add_sweep_args(p: argparse.ArgumentParser) -> None:
+    """Arguments every study shares: config, overrides, output, where the Ray tasks run."""
+    p.add_argument("--config", "-c", type=Path, help="YAML config for every run (default: built-in defaults)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key for every run (repeatable)")
+    p.add_argument("--out", "-o", type=Path, required=True, help="output folder (one run folder per task)")
+    p.add_argument("--ray-address", help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
+    p.add_argument("--serial", action="store_true", help="run the tasks one after the other in this process")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ablate", help="feature x motion-blur study: median RPE table (Table 5.4 layout) and ATE",
+                       description="Run every (bag, features, blur K) combination as an independent Ray task and "
+                                   "print median RPE % with rows = features and columns = K, then ATE RMSE.")
+    p.add_argument("--bag", "-b", type=Path, help="sequence (bag or image folder)")
+    p.add_argument("--bags", type=Path, nargs="+", default=[], help="more sequences")
+    p.add_argument("--features", default=DEFAULT_FEATURES, help=f"comma list (default {DEFAULT_FEATURES})")
+    p.add_argument("--blur", default="0,10,20", help="comma list of motion-blur kernel sizes (default 0,10,20)")
+    p.add_argument("--trajectory", default="odometry",
+                   help="trajectory in the table: odometry (the original system, default), ba or slam")
+    p.add_argument("--no-match-pictures", action="store_true", help="skip match pictures at the worst blur")
+    add_sweep_args(p)
+    p.set_defaults(func=run)
+
+
+def _split(text: str, what: str) -> list[str]:
+    from forestslam.errors import UserError
+
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise UserError(f"--{what} is empty")
+    if len(set(items)) != len(items):
+        raise UserError(f"--{what} lists a value twice: {text}")
+    return items
+
+
+def run(args: argparse.Namespace) -> int:
+    from forestslam.config import load_config
+    from forestslam.errors import UserError
+    from forestslam.sweep import SweepTask, ablation_tables, results_table_markdown, run_grid, task_config
+    from frontend.io import write_text_atomic
+
+    bags = ([args.bag] if args.bag else []) + list(args.bags)
+    if not bags:
+        raise UserError("give a sequence with --bag (and more with --bags)")
+    for b in bags:
+        if not b.exists():
+            raise UserError(f"sequence not found: {b}")
+    stems = [b.stem for b in bags]
+    if len(set(stems)) != len(stems):
+        raise UserError(f"sequences must have distinct names, got {stems}")
+    features = _split(args.features, "features")
+    try:
+        blurs = [int(x) for x in _split(args.blur, "blur")]
+    except ValueError:
+        raise UserError(f"--blur must be a comma list of integers, got {args.blur!r}") from None
+    if any(k < 0 for k in blurs):
+        raise UserError(f"--blur kernel sizes must be >= 0, got {blurs}")
+    base = load_config(args.config, args.set).model_dump(mode="json")
+    worst = max(blurs)
+    tasks = []
+    for bag, stem in zip(bags, stems):
+        for f in features:
+            for k in blurs:
+                cfg = task_config(base, [f"features.name={f}", f"degradation.blur_kernel={k}"])
+                tasks.append(SweepTask(name=f"{stem}/{f}/K{k}", out_dir=str(args.out / stem / f / f"blur{k}"),
+                                       params={"bag": stem, "features": f, "blur": k}, config=cfg,
+                                       bag=str(bag.resolve()),
+                                       kwargs={"match_pictures": k == worst and not args.no_match_pictures}))
+    results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
+    md, data = ablation_tables(results, features=features, blurs=blurs, trajectory=args.trajectory)
+    runs = results_table_markdown(results)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out / "ablation.md", md + "\nRuns\n\n" + runs)
+    write_text_atomic(args.out / "ablation.json", json.dumps(
+        {"tables": data, "runs": [r.to_dict() for r in results]}, indent=2, default=str))
+    print(md)
+    print(runs, end="")
+    print(f"tables: {args.out / 'ablation.md'}")
+    return 0 if all(r.ok for r in results) else 1

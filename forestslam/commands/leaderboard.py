@@ -1,0 +1,59 @@
+"""`forest-slam leaderboard`: every sequence in a folder, per-sequence and average table (BotanicGarden layout)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from forestslam.commands.ablate import add_sweep_args
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("leaderboard", help="run every sequence in a folder: BotanicGarden leaderboard table",
+                       description="Run each sequence (*.bag, ROS2 bag folders, image folders) in --bags as an "
+                                   "independent Ray task with one config, and print median RPE per sequence and "
+                                   "on average, with the published rows beside ours for real BotanicGarden "
+                                   "sequences.")
+    p.add_argument("--bags", type=Path, required=True, help="folder with the sequences")
+    add_sweep_args(p)
+    p.set_defaults(func=run)
+
+
+def find_sequences(folder: Path) -> list[Path]:
+    """ROS1 bags (*.bag), ROS2 bag folders (metadata.yaml) and image folders (times.txt) in `folder`."""
+    out = []
+    for p in sorted(folder.iterdir()):
+        if p.is_file() and p.suffix == ".bag":
+            out.append(p)
+        elif p.is_dir() and ((p / "metadata.yaml").is_file() or (p / "times.txt").is_file()):
+            out.append(p)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from forestslam.config import load_config
+    from forestslam.errors import UserError
+    from forestslam.sweep import SweepTask, leaderboard_tables, results_table_markdown, run_grid, task_config
+    from frontend.io import write_text_atomic
+
+    if not args.bags.is_dir():
+        raise UserError(f"--bags must be a folder of sequences: {args.bags}")
+    seqs = find_sequences(args.bags)
+    if not seqs:
+        have = ", ".join(sorted(p.name for p in args.bags.iterdir())[:20]) or "nothing"
+        raise UserError(f"no sequences (*.bag, ROS2 bag folders, image folders) in {args.bags}; it has: {have}")
+    cfg = task_config(load_config(args.config, args.set).model_dump(mode="json"))
+    tasks = [SweepTask(name=p.stem, out_dir=str(args.out / p.stem), params={"sequence": p.stem}, config=cfg,
+                       bag=str(p.resolve())) for p in seqs]
+    results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
+    md, data = leaderboard_tables(results)
+    runs = results_table_markdown(results)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out / "leaderboard.md", md + "\nRuns\n\n" + runs)
+    write_text_atomic(args.out / "leaderboard.json", json.dumps(
+        {"tables": data, "runs": [r.to_dict() for r in results]}, indent=2, default=str))
+    print(md)
+    print(runs, end="")
+    print(f"tables: {args.out / 'leaderboard.md'}")
+    return 0 if all(r.ok for r in results) else 1

@@ -1,0 +1,155 @@
+"""A grid of independent runs on a local Ray: results in one table, a failing task reported with its log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from forestslam.evaluation import evaluate
+from forestslam.sweep import (SweepTask, evaluate_task, results_rows, results_table_markdown, run_grid)
+from forestslam.trajectory import Trajectory
+from frontend.geometry import make_T
+
+
+def _line(n: int, step: float, wobble: float) -> Trajectory:
+    s = np.arange(n) * step
+    P = [make_T(np.eye(3), np.array([x, wobble * np.sin(x / 3.0), 0.05 * np.cos(x / 5.0)])) for x in s]
+    return Trajectory(100.0 + np.arange(n) * 0.1, np.stack(P), "body")
+
+
+@pytest.fixture()
+def grid(tmp_path: Path):
+    gt = _line(300, 0.1, 1.0)                      # ~31 m
+    a = _line(300, 0.102, 1.0)                    # 2 % long
+    b = _line(300, 0.095, 1.1)
+    gt.write_tum(tmp_path / "gt.tum")
+    a.write_tum(tmp_path / "a.tum")
+    b.write_tum(tmp_path / "b.tum")
+    (tmp_path / "bad.tum").write_text("1.0 2.0 3.0\n")          # a broken file: that task raises
+    tasks = [SweepTask(name=n, out_dir=str(tmp_path / "runs" / n), params={"est": n},
+                       kwargs={"est": str(tmp_path / f"{n}.tum"), "gt": str(tmp_path / "gt.tum"), "segment_m": 5.0})
+             for n in ("a", "bad", "b")]
+    return tmp_path, tasks
+
+
+def test_local_ray_grid_collects_results_and_reports_the_failure(grid):
+    import ray
+
+    tmp, tasks = grid
+    try:
+        results = run_grid(tasks, num_cpus=2, func=evaluate_task, gpus_per_task=0)
+        assert not ray.is_initialized()          # the instance started by run_grid is shut down
+    finally:
+        ray.shutdown()
+    assert [r.name for r in results] == ["a", "bad", "b"]
+    assert [r.ok for r in results] == [True, False, True]
+    for r in (results[0], results[2]):
+        want = evaluate(Trajectory.read_tum(tmp / f"{r.name}.tum"), Trajectory.read_tum(tmp / "gt.tum"),
+                        segment_m=5.0, name="estimate")
+        got = r.metrics["trajectories"]["estimate"]
+        assert got["rpe_median_pct"] == pytest.approx(want.rpe_median_pct, rel=1e-12)
+        assert got["ate_rmse_m"] == pytest.approx(want.ate_rmse_m, rel=1e-12)
+        assert got["rpe_median_pct"] > 0.5
+        assert (Path(r.out_dir) / "metrics.json").is_file()          # each task writes its own folder
+        assert "RPE median" in Path(r.log_path).read_text()          # and its own log
+    bad = results[1]
+    assert bad.error.startswith("TrajectoryError:") and "bad.tum:1" in bad.error
+    assert Path(bad.log_path).is_file() and Path(bad.log_path).parent == tmp / "runs" / "bad"
+    assert "Traceback" in bad.log_tail and "expected 8 numbers" in bad.log_tail
+
+    rows = results_rows(results)
+    assert rows[0]["estimate.rpe_median_pct"] == results[0].metrics["trajectories"]["estimate"]["rpe_median_pct"]
+    md = results_table_markdown(results)
+    assert md.splitlines()[0].startswith("| task | est | ok |")
+    assert "FAILED bad: TrajectoryError" in md
+
+
+def test_serial_mode_gives_the_same_table(grid):
+    _, tasks = grid
+    results = run_grid(tasks, func=evaluate_task, use_ray=False)
+    assert [r.ok for r in results] == [True, False, True]
+    assert "expected 8 numbers" in results[1].log_tail
+
+
+def test_task_names_must_be_unique(tmp_path: Path):
+    t = SweepTask(name="x", out_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="unique"):
+        run_grid([t, t], use_ray=False)
+
+
+# --- the study commands, with a stand-in pipeline (serial mode: the stand-in is patched in-process) ---
+_DRIFT = {"orb+bf": 0.004, "aliked+lightglue": 0.0005}
+
+
+def _fake_run_sequence(cfg, bag, out, *, progress=False):
+    """A pipeline stand-in: drift grows with blur, faster for ORB; SuperPoint+SuperGlue has no weights."""
+    from forestslam.errors import UserError
+
+    if cfg.features.name == "superpoint+superglue":
+        raise UserError("SuperPoint weights not found in /nowhere/superpoint_v1.pth")
+    gt = _line(300, 0.1, 1.0)
+    k = 1.0 + _DRIFT[cfg.features.name] * (1 + cfg.degradation.blur_kernel) * (2 if "loop" in str(bag) else 1)
+    est = _line(300, 0.1 * k, 1.0)
+    m = evaluate(est, gt, segment_m=5.0, name="odometry")
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return {"sequence": str(bag), "rpe_segment_m": 5.0, "trajectories": {"odometry": m.to_dict()}}
+
+
+def test_ablate_prints_table_5_4_layout(tmp_path, monkeypatch, capsys):
+    import forestslam.pipeline
+    from forestslam.cli import main
+
+    monkeypatch.setattr(forestslam.pipeline, "run_sequence", _fake_run_sequence)
+    bag = tmp_path / "BotanicGarden_1018-00.bag"
+    bag.write_bytes(b"")
+    rc = main(["ablate", "--bag", str(bag), "--features", "orb+bf,superpoint+superglue,aliked+lightglue",
+               "--blur", "0,10,20", "--out", str(tmp_path / "abl"), "--serial", "--no-match-pictures"])
+    out = capsys.readouterr().out
+    assert rc == 1                                   # one feature failed: reported, the others finished
+    lines = out.splitlines()
+    i = lines.index("| features | K=0 | K=10 | K=20 |")
+    assert lines[i + 2].startswith("| orb+bf | ") and lines[i + 3] == "| superpoint+superglue | failed | failed | failed |"
+    orb = [float(x) for x in lines[i + 2].strip("| ").split(" | ")[1:]]
+    ali = [float(x) for x in lines[i + 4].strip("| ").split(" | ")[1:]]
+    want = [evaluate(_line(300, 0.1 * (1 + 0.004 * (1 + b)), 1.0), _line(300, 0.1, 1.0), segment_m=5.0).rpe_median_pct
+            for b in (0, 10, 20)]
+    assert orb == pytest.approx(want, abs=6e-4)       # printed with 3 decimals
+    assert orb[2] > orb[0] + 5 and ali[2] < 2.0         # the stand-in's ORB degrades with blur
+    assert lines[i + 5] == "| orb+bf (published, 1018-00) | 3.304 | 17.984 | 58.302 |"
+    assert "ATE RMSE m by motion-blur kernel size K" in out
+    assert "FAILED BotanicGarden_1018-00/superpoint+superglue/K0: UserError: SuperPoint weights" in out
+    assert (tmp_path / "abl" / "BotanicGarden_1018-00" / "orb+bf" / "blur20" / "task.log").is_file()
+    assert (tmp_path / "abl" / "ablation.md").is_file() and (tmp_path / "abl" / "ablation.json").is_file()
+
+
+def test_leaderboard_puts_published_rows_beside_real_sequences(tmp_path, monkeypatch, capsys):
+    import forestslam.pipeline
+    from forestslam.cli import main
+
+    monkeypatch.setattr(forestslam.pipeline, "run_sequence", _fake_run_sequence)
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    for n in ("BotanicGarden_1018_00.bag", "forest_loop.bag", "notes.txt"):
+        (bags / n).write_bytes(b"")
+    rc = main(["leaderboard", "--bags", str(bags), "--out", str(tmp_path / "lb"), "--serial",
+               "--set", "features.name=orb+bf"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    lines = out.splitlines()
+    h = next(k for k, line in enumerate(lines) if line.startswith("| sequence | path m | segment m | ours odometry |"))
+    assert "Forest SLAM stereo (SP+SG, odometry only)" in lines[h] and "VINS-Mono" in lines[h]
+    real, synth, avg, avg_bg = lines[h + 2], lines[h + 3], lines[h + 4], lines[h + 5]
+    length = _line(300, 0.1, 1.0).path_length()
+    assert real.startswith(f"| BotanicGarden_1018_00 (1018-00) | {length:.1f} | 5 | ")
+    assert real.endswith("| 0.823 | 5.823 | 5.220 | 4.118 | 3.859 |")
+    assert synth.startswith("| forest_loop | ") and synth.endswith("|  |  |  |  |  |")
+    ours = [float(row.split(" | ")[3]) for row in (real, synth)]
+    assert ours[1] > ours[0] > 0
+    assert avg.startswith("| average (2) |  |  | ") and avg.endswith("|  |  |  |  |  |")
+    assert float(avg.split(" | ")[3]) == pytest.approx(np.mean(ours), abs=1.1e-3)
+    # the comparable average: ours and the published ones over the same (real) sequences
+    assert avg_bg == f"| average (1 BotanicGarden) |  |  | {ours[0]:.3f} | 0.823 | 5.823 | 5.220 | 4.118 | 3.859 |"
+    assert "ATE RMSE m" in out and (tmp_path / "lb" / "leaderboard.json").is_file()
+
