@@ -396,15 +396,21 @@ def _run(cfg: Config, bag: Path, out: Path, progress: bool, calibration_file: Pa
 
 
 def alignment_transform(est: Trajectory, gt: Trajectory) -> np.ndarray:
-    """SE(3) Umeyama alignment T_gt_est of the estimate's positions onto the ground truth at common stamps."""
+    """SE(3) Umeyama alignment T_gt_est of the estimate onto the ground truth at common stamps.
+
+    Positions alone leave the rotation about a straight path undetermined, so each pose also
+    contributes the tips of its unit x and y axes: the alignment uses orientation as well."""
     from evo.core.geometry import umeyama_alignment
 
     gt_i, covered = gt.interpolate(est.stamps)
-    x = est.positions[covered]
-    y = gt_i.positions
-    if len(x) < 3:
+    if covered.sum() < 2:
         return np.eye(4)
-    r, t, _ = umeyama_alignment(x.T, y.T, False)
+    Pe, Pg = est.poses[covered], gt_i.poses
+
+    def pts(P: np.ndarray) -> np.ndarray:
+        return np.concatenate([P[:, :3, 3], P[:, :3, 3] + P[:, :3, 0], P[:, :3, 3] + P[:, :3, 1]])
+
+    r, t, _ = umeyama_alignment(pts(Pe).T, pts(Pg).T, False)
     T = np.eye(4)
     T[:3, :3] = r
     T[:3, 3] = t
@@ -470,11 +476,12 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, gt: Trajectory, ou
         if cfg.eval.T_gt_world is not None:
             T_gt_est = np.asarray(cfg.eval.T_gt_world) @ T_gt_est
         obs = traj.transformed(T_left=T_gt_est).positions
-        res[name] = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est, observed_positions=obs,
-                                 max_range=cfg.mapping.max_depth_m)
+        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est, observed_positions=obs,
+                         max_range=cfg.mapping.max_depth_m)
+        res[name] = m.to_dict()
         if name == best:
             try:
-                error_image(out / "map_error.png", np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est)
+                error_image(out / "map_error.png", m)
             except Exception:
                 log.exception("map error picture failed")
     return res

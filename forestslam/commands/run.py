@@ -84,9 +84,9 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
     mp = (metrics.get("map") or {}).get("eval")
     if mp:
         for name, m in mp.items():
-            acc = m.get("accuracy_median_m")
-            f10 = (m.get("fscore") or {}).get("0.1") if isinstance(m.get("fscore"), dict) else m.get("fscore_10cm")
-            print(f"map ({name}): accuracy median {_fmt(acc, 4)} m, F-score@10cm {_fmt(f10)}")
+            print(f"map ({name}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m, "
+                  f"completeness median {_fmt(m.get('completeness_median'), 4)} m, "
+                  f"F-score@10cm {_fmt((m.get('fscore') or {}).get('10'))}")
     t = metrics.get("timings", {})
     if "total_s" in t:
         print(f"time: {t['total_s']:.1f} s ({t.get('fps', 0):.2f} frames/s)")
