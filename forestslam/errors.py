@@ -12,5 +12,7 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forestslam.calibration import CalibrationError
     from forestslam.config import ConfigError
     from forestslam.trajectory import TrajectoryError
+    from frontend.features.base import FeatureFrontendError
+    from frontend.weights import WeightsError
 
-    return (UserError, ConfigError, CalibrationError, TrajectoryError)
+    return (UserError, ConfigError, CalibrationError, TrajectoryError, WeightsError, FeatureFrontendError)
