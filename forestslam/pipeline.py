@@ -192,13 +192,22 @@ def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, accepted: lis
 def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
                  calibration_file: str | os.PathLike | None = None) -> dict[str, Any]:
     """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`."""
+    from forestslam.sequence import open_sequence
+
     bag = Path(bag)
     out = Path(out)
+    # bad input (sequence, calibration, weights) fails here, before anything in `out` is touched
+    calib = find_calibration(cfg, bag, Path(calibration_file) if calibration_file else None)
+    seq = open_sequence(bag, cfg.dataset, calibration=calib)
+    if seq.calibration is None:
+        raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
+                        f"or put {bag.stem}.calib.yaml beside the bag")
+    fe = _make_frontend(cfg)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.yaml", dump_config(cfg))
     with _RunLog(out / "run.log"):
         try:
-            return _run(cfg, bag, out, progress, Path(calibration_file) if calibration_file else None)
+            return _run(cfg, seq, fe, bag, out, progress)
         except Exception:
             log.exception("run failed")
             raise
@@ -213,24 +222,17 @@ def _make_frontend(cfg: Config):
     return create_frontend(fcfg)
 
 
-def _run(cfg: Config, bag: Path, out: Path, progress: bool, calibration_file: Path | None) -> dict[str, Any]:
-    from forestslam.sequence import open_sequence
+def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str, Any]:
     from frontend.degrade import apply_degradation
 
     t_start = time.perf_counter()
-    calib = find_calibration(cfg, bag, calibration_file)
-    seq = open_sequence(bag, cfg.dataset, calibration=calib)
     calib = seq.calibration
-    if calib is None:
-        raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
-                        f"or put {bag.stem}.calib.yaml beside the bag")
     camera = calib.rectified_camera
     T_left_rect = calib.T_left_rectleft          # rectified left camera in the raw left camera
     T_rect_left = inv_T(T_left_rect)
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
              camera.height, cfg.features.name, cfg.mode)
 
-    fe = _make_frontend(cfg)
     stereo_mode = cfg.mode == "stereo"
     if stereo_mode:
         from frontend.tracker import Tracker
