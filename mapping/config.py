@@ -1,18 +1,52 @@
-"""Settings of map building."""
+"""Settings of map building: per-keyframe dense clouds, fusion into the voxel map, outputs."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class MappingConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     enabled: bool = True
+    # --- per-keyframe dense cloud (mapping.cloud.keyframe_cloud) -----------------------------
+    pixel_stride: int = Field(2, ge=1)               # use every n-th pixel in u and v
+    min_disparity_px: float = Field(1.0, gt=0)       # below: too far / unreliable
+    min_depth_m: float = Field(0.3, ge=0)
+    max_depth_m: float = Field(12.0, gt=0)           # hard range limit of the map
+    # and the range where the expected depth error z^2 * disparity_std / (fx * baseline) stays below
+    # max_depth_std_m (8 m at the 480x300 BotanicGarden rig, 11.5 m at 960x600); None = off
+    max_depth_std_m: float | None = Field(0.2, gt=0)
+    disparity_std_px: float = Field(0.25, gt=0)      # assumed disparity noise (SGBM, sub-pixel)
+    max_disparity_step_px: float | None = Field(1.5, gt=0)  # reject pixels at depth edges (flying pixels); None = off
+    min_texture: float | None = Field(2.0, ge=0)     # min grey-level std (0-255) in a 5x5 window; None = off
+    lr_max_diff_px: float = Field(1.0, gt=0)         # left-right check, when a right disparity is given
+    keyframe_voxel_size: float = Field(0.05, gt=0)   # voxelise each keyframe cloud at insertion
+    max_points_per_keyframe: int | None = Field(40000, gt=0)  # memory bound per keyframe (15 bytes a point)
+    # --- fusion (mapping.fusion.MapBuilder.fuse) ----------------------------------------------
     voxel_size: float = Field(0.05, gt=0)
-    keyframe_voxel_size: float = 0.05            # voxelise each keyframe cloud at insertion
-    max_depth_m: float = 12.0
-    pixel_stride: int = Field(2, ge=1)
-    outlier_removal: str = "statistical"          # statistical | radius | none
+    outlier_removal: Literal["statistical", "radius", "none"] = "statistical"
+    statistical_nb_neighbors: int = Field(20, ge=1)
+    statistical_std_ratio: float = Field(2.0, gt=0)
+    radius_nb_points: int = Field(4, ge=1)
+    radius_m: float = Field(0.15, gt=0)
     estimate_normals: bool = False
+    normals_radius_m: float = Field(0.15, gt=0)
+    normals_max_nn: int = Field(30, ge=3)
+    fusion_chunk_points: int = Field(2_000_000, ge=1000)  # points voxelised at once during fusion (memory bound)
+    # --- LiDAR map (monocular mode; mapping.lidar) --------------------------------------------
+    T_cam_lidar: list[list[float]] | None = None     # LiDAR frame in the left camera frame
+    lidar_min_range_m: float = Field(1.0, ge=0)
+    lidar_max_range_m: float = Field(30.0, gt=0)
+    # --- outputs ------------------------------------------------------------------------------
     write_bag: bool = True
+    bag_path_snapshots: int = Field(1, ge=1)         # Path messages per trajectory in slam.bag (growing)
+
+    @field_validator("T_cam_lidar")
+    @classmethod
+    def _check_4x4(cls, v: list[list[float]] | None) -> list[list[float]] | None:
+        if v is not None and (len(v) != 4 or any(len(r) != 4 for r in v)):
+            raise ValueError("must be a 4x4 matrix (4 rows of 4 numbers)")
+        return v

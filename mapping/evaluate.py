@@ -1,0 +1,320 @@
+"""Comparison of a map with a ground-truth scan: accuracy, completeness, F-score, Chamfer, optional ICP.
+
+Accuracy is map -> ground truth (each map point's distance to the nearest GT point, against the
+whole scan); completeness is ground truth -> map over the GT points the cameras observed, so
+unvisited parts of the scan do not count: those some camera sees within `max_range` (visibility
+crop, given camera poses and intrinsics) or, more roughly, those within `max_range` of a camera
+position. Knows nothing of files or plots (see mapping.plots and `forest-slam map-eval`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from frontend.geometry import inv_T, rotation_angle_deg, transform_points
+from frontend.types import StereoCamera
+from mapping.cloud import to_o3d
+
+log = logging.getLogger(__name__)
+
+DEFAULT_THRESHOLDS = (0.05, 0.10, 0.20)
+
+
+@dataclass
+class IcpReport:
+    """ICP refinement of the map -> GT alignment: `T_correction` maps the (already aligned) map
+    onto the GT; fitness / RMSE over correspondences within `max_distance`, before and after."""
+
+    method: str
+    max_distance: float
+    fitness_before: float
+    rmse_before: float
+    fitness_after: float
+    rmse_after: float
+    T_correction: list[list[float]]
+    correction_translation_m: float
+    correction_rotation_deg: float
+    accuracy_mean_before: float
+    accuracy_median_before: float
+    completeness_median_before: float
+    fscore_before: dict[str, float]
+
+
+@dataclass
+class MapMetrics:
+    """Map quality against a ground-truth scan (metres). Dicts are keyed by threshold in cm ("5", "10", "20")."""
+
+    n_map: int
+    n_gt: int
+    n_gt_observed: int
+    accuracy_mean: float
+    accuracy_median: float
+    accuracy_p90: float
+    completeness_mean: float
+    completeness_median: float
+    completeness_p90: float
+    chamfer: float                                  # mean of accuracy_mean and completeness_mean
+    precision: dict[str, float]
+    recall: dict[str, float]
+    fscore: dict[str, float]
+    max_range: float | None
+    crop: str = "none"                              # which GT points count for completeness: visibility | distance | none
+    icp: IcpReport | None = None
+    # per-point results for pictures, not part of the summary
+    points_eval: np.ndarray | None = field(default=None, repr=False, compare=False)   # (N,3) map in the GT frame
+    map_errors: np.ndarray | None = field(default=None, repr=False, compare=False)    # (N,) accuracy distances
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("points_eval")
+        d.pop("map_errors")
+        return d
+
+    def table(self) -> str:
+        """A plain-text table for the terminal and reports."""
+        rows = [
+            ("points (map / GT / GT observed)", f"{self.n_map} / {self.n_gt} / {self.n_gt_observed}"),
+            ("observed region", self.crop if self.max_range is None else f"{self.crop}, {self.max_range:.1f} m"),
+            ("accuracy mean / median / p90 (m)",
+             f"{self.accuracy_mean:.4f} / {self.accuracy_median:.4f} / {self.accuracy_p90:.4f}"),
+            ("completeness mean / median / p90 (m)",
+             f"{self.completeness_mean:.4f} / {self.completeness_median:.4f} / {self.completeness_p90:.4f}"),
+            ("chamfer (m)", f"{self.chamfer:.4f}"),
+        ]
+        for k in self.fscore:
+            rows.append((f"P / R / F @ {k} cm", f"{self.precision[k]:.3f} / {self.recall[k]:.3f} / {self.fscore[k]:.3f}"))
+        if self.icp is not None:
+            i = self.icp
+            rows += [
+                (f"ICP {i.method} fitness before -> after", f"{i.fitness_before:.3f} -> {i.fitness_after:.3f}"),
+                ("ICP inlier RMSE before -> after (m)", f"{i.rmse_before:.4f} -> {i.rmse_after:.4f}"),
+                ("ICP accuracy median before -> after (m)", f"{i.accuracy_median_before:.4f} -> {self.accuracy_median:.4f}"),
+                ("ICP correction (m / deg)", f"{i.correction_translation_m:.4f} / {i.correction_rotation_deg:.3f}"),
+            ]
+        w = max(len(r[0]) for r in rows)
+        return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
+
+
+def _thr_key(t: float) -> str:
+    return f"{t * 100:g}"
+
+
+def _nn_distances(src: np.ndarray, dst_pcd: o3d.geometry.PointCloud) -> np.ndarray:
+    if len(src) == 0:
+        return np.zeros(0)
+    if len(dst_pcd.points) == 0:
+        return np.full(len(src), np.inf)
+    return np.asarray(to_o3d(src).compute_point_cloud_distance(dst_pcd))
+
+
+def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range: float) -> np.ndarray:
+    """(N,) bool: points within `max_range` of any of the (K,3) camera positions."""
+    pos = np.asarray(observed_positions, float).reshape(-1, 3)
+    if len(pos) == 0 or len(points) == 0:
+        return np.zeros(len(points), bool)
+    d, _ = cKDTree(pos).query(np.asarray(points, float), k=1, distance_upper_bound=max_range)
+    return np.isfinite(d)
+
+
+def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoCamera, max_range: float, *,
+                    downscale: int = 4, gap_m: float = 0.2, gap_rel: float = 0.02, min_depth_m: float = 0.2,
+                    gt_spacing_m: float | None = None, max_splat_px: int = 6) -> np.ndarray:
+    """(N,) bool: scan points that some camera (poses T_w_c (K,4,4), pinhole `camera`) sees within
+    `max_range` metres: inside its image and not hidden behind other scan points.
+
+    Per pose the scan is projected at 1/`downscale` of the image resolution, each sample as a disk
+    of its spacing (`gt_spacing_m`, estimated when None) so near surfaces have no holes. In each
+    pixel only the first depth layer is visible: the samples before the first depth gap larger than
+    `max(gap_m, 4 * spacing) + gap_rel * z` (a surface seen at a grazing angle has no such gap, an
+    occluder has). An approximation: against ray-cast truth on the synthetic forest (480x300,
+    8 m) it keeps 96-98 % of the visible samples, and 2-20 % of what it keeps is hidden ground just
+    behind an object's foot (within a pixel's depth span). Cost: about a second per pose with
+    100k scan points in range (2 shared cores).
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    vis = np.zeros(len(P), bool)
+    poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
+    if len(P) == 0 or len(poses) == 0:
+        return vis
+    tree = cKDTree(P)
+    if gt_spacing_m is None:
+        sample = P[np.random.default_rng(0).choice(len(P), size=min(len(P), 2000), replace=False)]
+        gt_spacing_m = float(np.median(tree.query(sample, k=2)[0][:, 1]))
+    gap0 = max(gap_m, 4.0 * gt_spacing_m)
+    s = float(downscale)
+    fx, fy, cx, cy = camera.fx / s, camera.fy / s, (camera.cx + 0.5) / s - 0.5, (camera.cy + 0.5) / s - 0.5
+    W, H = int(np.ceil(camera.width / s)), int(np.ceil(camera.height / s))
+    for T in poses:
+        idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
+        if len(idx) == 0:
+            continue
+        pc = transform_points(inv_T(T), P[idx])
+        z = pc[:, 2]
+        front = z > min_depth_m
+        idx, pc, z = idx[front], pc[front], z[front]
+        uf, vf = fx * pc[:, 0] / z + cx, fy * pc[:, 1] / z + cy
+        u, v = np.floor(uf + 0.5).astype(np.int64), np.floor(vf + 0.5).astype(np.int64)
+        r = np.minimum(np.floor(gt_spacing_m * fx / (2 * z) + 0.5).astype(np.int64), max_splat_px)
+        inside = (u >= -r) & (u < W + r) & (v >= -r) & (v < H + r)
+        idx, z, u, v, r = idx[inside], z[inside], u[inside], v[inside], r[inside]
+        if len(idx) == 0:
+            continue
+        # entries (pixel, depth, sample): the sample's own pixel plus its disk of radius r
+        ent_u, ent_v, ent_z, ent_i = [u], [v], [z], [np.arange(len(idx))]
+        for rad in range(1, int(r.max()) + 1 if len(r) else 1):
+            sel = np.nonzero(r >= rad)[0]
+            ring = [(du, dv) for du in range(-rad, rad + 1) for dv in range(-rad, rad + 1)
+                    if max(abs(du), abs(dv)) == rad and du * du + dv * dv <= (rad + 0.5) ** 2]
+            for du, dv in ring:
+                ent_u.append(u[sel] + du)
+                ent_v.append(v[sel] + dv)
+                ent_z.append(z[sel])
+                ent_i.append(sel)
+        eu, ev, ez, ei = (np.concatenate(a) for a in (ent_u, ent_v, ent_z, ent_i))
+        ok = (eu >= 0) & (eu < W) & (ev >= 0) & (ev < H)
+        pix, ez, ei = (ev * W + eu)[ok], ez[ok], ei[ok]
+        # first depth layer per pixel
+        order = np.lexsort((ez, pix))
+        zs, ps = ez[order], pix[order]
+        same = np.r_[False, ps[1:] == ps[:-1]]
+        gap = same & (np.r_[0.0, np.diff(zs)] > gap0 + gap_rel * np.r_[zs[0], zs[:-1]])
+        n_gaps = np.cumsum(gap)
+        start = np.maximum.accumulate(np.where(~same, np.arange(len(zs)), 0))
+        first = (n_gaps - n_gaps[start]) == 0
+        vis[idx[ei[order[first]]]] = True
+    return vis
+
+
+def _stats(d: np.ndarray) -> tuple[float, float, float]:
+    if len(d) == 0:
+        return float("nan"), float("nan"), float("nan")
+    if not np.isfinite(d).all():          # nothing to measure against (empty map)
+        return float("inf"), float("inf"), float("inf")
+    return float(np.mean(d)), float(np.median(d)), float(np.percentile(d, 90))
+
+
+def _summary(acc: np.ndarray, comp: np.ndarray, thresholds) -> dict:
+    am, amed, a90 = _stats(acc)
+    cm, cmed, c90 = _stats(comp)
+    P, R, F = {}, {}, {}
+    for t in thresholds:
+        k = _thr_key(t)
+        p = float(np.mean(acc < t)) if len(acc) else 0.0
+        r = float(np.mean(comp < t)) if len(comp) else 0.0
+        P[k], R[k], F[k] = p, r, (2 * p * r / (p + r) if p + r > 0 else 0.0)
+    return dict(accuracy_mean=am, accuracy_median=amed, accuracy_p90=a90,
+                completeness_mean=cm, completeness_median=cmed, completeness_p90=c90,
+                chamfer=0.5 * (am + cm), precision=P, recall=R, fscore=F)
+
+
+def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: np.ndarray | None = None,
+                 observed_positions: np.ndarray | None = None, max_range: float = 15.0, icp: bool = False,
+                 icp_method: Literal["point_to_point", "point_to_plane"] = "point_to_plane",
+                 icp_max_distance: float = 0.5, icp_iterations: int = 50,
+                 thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
+                 gt_voxel_size: float | None = None, observed_poses: np.ndarray | None = None,
+                 camera: StereoCamera | None = None) -> MapMetrics:
+    """Compare a map (N,3, world frame) with a ground-truth scan (M,3, GT frame).
+
+    `T_gt_world` (4x4) maps world points (map, camera positions and poses) into the GT frame
+    (identity when None). Which GT points count for completeness (`crop` in the result):
+    - `observed_poses` (K,4,4 camera poses T_w_c, world frame) with their `camera`: "visibility",
+      the points some camera sees within `max_range` (`visibility_mask`: in its image, not
+      occluded by other scan points);
+    - else `observed_positions` (K,3 camera positions, world frame; or the poses' positions):
+      "distance", the points within `max_range` of a camera position;
+    - else "none": the whole scan.
+    `icp` refines the alignment (map -> scan, `icp_method`, correspondences within
+    `icp_max_distance`) before the final numbers; the numbers before ICP are in `.icp`.
+    `gt_voxel_size` voxelises the scan first, so dense patches near the scanner do not dominate
+    completeness.
+    """
+    P = np.asarray(map_points, dtype=float).reshape(-1, 3)
+    G = np.asarray(gt_points, dtype=float).reshape(-1, 3)
+    P = P[np.isfinite(P).all(axis=1)]
+    G = G[np.isfinite(G).all(axis=1)]
+    if len(G) == 0:
+        raise ValueError("ground-truth cloud has no points")
+    T = np.eye(4) if T_gt_world is None else np.asarray(T_gt_world, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_gt_world must be 4x4, got {T.shape}")
+    P = transform_points(T, P)
+    gt_pcd = to_o3d(G)
+    if gt_voxel_size:
+        gt_pcd = gt_pcd.voxel_down_sample(float(gt_voxel_size))
+        G = np.asarray(gt_pcd.points)
+
+    rng: float | None = float(max_range)
+    if observed_poses is not None and camera is not None:
+        poses_gt = np.einsum("ij,njk->nik", T, np.asarray(observed_poses, float).reshape(-1, 4, 4))
+        obs, crop = visibility_mask(G, poses_gt, camera, max_range), "visibility"
+    elif observed_positions is not None or observed_poses is not None:
+        pos = (np.asarray(observed_poses, float).reshape(-1, 4, 4)[:, :3, 3] if observed_positions is None
+               else np.asarray(observed_positions, float).reshape(-1, 3))
+        obs, crop = observed_mask(G, transform_points(T, pos), max_range), "distance"
+    else:
+        obs, crop, rng = None, "none", None
+    G_obs = G if obs is None else G[obs]
+    if len(G_obs) == 0:
+        log.warning("no ground-truth point is observed (%s crop, %.1f m): completeness is undefined", crop, max_range)
+
+    icp_report = None
+    if icp and len(P) >= 3 and len(G_obs) >= 3:
+        acc0 = _nn_distances(P, gt_pcd)
+        comp0 = _nn_distances(G_obs, to_o3d(P))
+        before = _summary(acc0, comp0, thresholds)
+        # target: the scan around the map (not the observed crop, whose border would pull the map)
+        lo, hi = P.min(axis=0) - icp_max_distance, P.max(axis=0) + icp_max_distance
+        target = gt_pcd.crop(o3d.geometry.AxisAlignedBoundingBox(lo, hi))
+        T_corr, icp_report = _icp(P, target, icp_method, icp_max_distance, icp_iterations, before)
+        P = transform_points(T_corr, P)
+
+    acc = _nn_distances(P, gt_pcd)
+    comp = _nn_distances(G_obs, to_o3d(P))
+    s = _summary(acc, comp, thresholds)
+    return MapMetrics(n_map=len(P), n_gt=len(G), n_gt_observed=len(G_obs), max_range=rng, crop=crop, icp=icp_report,
+                      points_eval=P.astype(np.float32), map_errors=acc.astype(np.float32), **s)
+
+
+def _icp(P: np.ndarray, target: o3d.geometry.PointCloud, method: str, max_dist: float, iterations: int,
+         before: dict) -> tuple[np.ndarray, IcpReport]:
+    reg = o3d.pipelines.registration
+    src = to_o3d(P)
+    if method == "point_to_plane":
+        target = o3d.geometry.PointCloud(target)
+        target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(3 * max_dist, 0.1), max_nn=30))
+        est = reg.TransformationEstimationPointToPlane()
+    elif method == "point_to_point":
+        est = reg.TransformationEstimationPointToPoint()
+    else:
+        raise ValueError(f"icp_method must be point_to_point or point_to_plane, got {method!r}")
+    e0 = reg.evaluate_registration(src, target, max_dist, np.eye(4))
+    res = reg.registration_icp(src, target, max_dist, np.eye(4), est,
+                               reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                                          max_iteration=iterations))
+    Tc = np.asarray(res.transformation, dtype=float)
+    log.info("ICP %s: fitness %.3f -> %.3f, RMSE %.4f -> %.4f m, correction %.4f m",
+             method, e0.fitness, res.fitness, e0.inlier_rmse, res.inlier_rmse, np.linalg.norm(Tc[:3, 3]))
+    rep = IcpReport(method=method, max_distance=float(max_dist),
+                    fitness_before=float(e0.fitness), rmse_before=float(e0.inlier_rmse),
+                    fitness_after=float(res.fitness), rmse_after=float(res.inlier_rmse),
+                    T_correction=Tc.tolist(), correction_translation_m=float(np.linalg.norm(Tc[:3, 3])),
+                    correction_rotation_deg=rotation_angle_deg(Tc[:3, :3]),
+                    accuracy_mean_before=before["accuracy_mean"], accuracy_median_before=before["accuracy_median"],
+                    completeness_median_before=before["completeness_median"], fscore_before=before["fscore"])
+    return Tc, rep
+
+
+def error_image(path, metrics: MapMetrics, **kwargs) -> None:
+    """PNG of the map (top-down, GT frame) coloured by accuracy error; see `mapping.plots.error_image`."""
+    from mapping import plots
+
+    if metrics.points_eval is None or metrics.map_errors is None:
+        raise ValueError("metrics carry no per-point errors")
+    plots.error_image(path, metrics.points_eval, metrics.map_errors, **kwargs)
