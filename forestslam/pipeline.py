@@ -379,7 +379,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     # --- map -----------------------------------------------------------------------------------
     if builder is not None:
         t0 = time.perf_counter()
-        metrics["map"] = _write_maps(cfg, builder, kf_poses_by_name, best, out, bag, cam_traj, gt)
+        metrics["map"] = _write_maps(cfg, builder, kf_poses_by_name, best, out, bag, cam_traj, gt, camera)
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
     metrics["timings"] = {k: _stats_ms(v) for k, v in state.timings.items()}
     metrics["timings"]["total_s"] = time.perf_counter() - t_start
@@ -420,7 +420,7 @@ def alignment_transform(est: Trajectory, gt: Trajectory) -> np.ndarray:
 
 
 def _write_maps(cfg: Config, builder, kf_poses_by_name: dict[str, dict[int, np.ndarray]], best: str, out: Path,
-                bag: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None) -> dict[str, Any]:
+                bag: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, camera) -> dict[str, Any]:
     """Fuse the keyframe clouds with the best and the odometry-only poses; write PLYs, slam.bag,
     the top-down picture, and compare with the ground-truth scan when there is one.
 
@@ -454,17 +454,23 @@ def _write_maps(cfg: Config, builder, kf_poses_by_name: dict[str, dict[int, np.n
         log.exception("map picture failed")
     gt_map = find_gt_map(cfg, bag)
     if gt_map is not None and gt is not None:
-        result["eval"] = _evaluate_maps(cfg, maps, gt_map, cam_traj, gt, out, best)
+        result["eval"] = _evaluate_maps(cfg, maps, gt_map, cam_traj, kf_poses_by_name, camera, gt, out, best)
     elif gt_map is None:
         log.info("no ground-truth map for %s (set eval.gt_map): map not evaluated", bag)
     return result
 
 
-def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, gt: Trajectory, out: Path, best: str) -> dict[str, Any]:
+MAX_VISIBILITY_POSES = 60
+
+
+def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, camera, gt: Trajectory,
+                   out: Path, best: str) -> dict[str, Any]:
     """Compare maps with the ground-truth scan. Each map lives in its estimate's world; the
     transform into the scan's world is the SE(3) alignment of that trajectory to the ground truth
-    (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>)."""
+    (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>).
+    Completeness counts the scan points the keyframe cameras could see within the map's range."""
     import open3d as o3d
+    from mapping.cloud import effective_max_depth
     from mapping.evaluate import evaluate_map, error_image
 
     gt_pcd = o3d.io.read_point_cloud(str(gt_map))
@@ -477,9 +483,13 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, gt: Trajectory, ou
         T_gt_est = alignment_transform(traj, gt)
         if cfg.eval.T_gt_world is not None:
             T_gt_est = np.asarray(cfg.eval.T_gt_world) @ T_gt_est
-        obs = traj.transformed(T_left=T_gt_est).positions
-        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est, observed_positions=obs,
-                         max_range=cfg.mapping.max_depth_m)
+        kf = kf_poses_by_name[name]
+        ids = sorted(kf)
+        if len(ids) > MAX_VISIBILITY_POSES:  # about 1 s each; an even subset sees the same region
+            ids = [ids[k] for k in np.linspace(0, len(ids) - 1, MAX_VISIBILITY_POSES).round().astype(int)]
+        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est,
+                         observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
+                         max_range=effective_max_depth(camera, cfg.mapping))
         res[name] = m.to_dict()
         if name == best:
             try:
