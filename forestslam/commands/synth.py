@@ -1,0 +1,45 @@
+"""`forest-slam synth`: render a synthetic forest sequence (bag, ground truth, calibration, scan)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from forestslam.synth import synthesize
+
+    res = synthesize(args.out, args.name, args.frames, args.trajectory, args.seed, args.scale,
+                     blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress)
+    meta = res["meta"]
+    w, h = meta["image_size"]
+    t = res["timing_s"]["frames"] / max(meta["frames"], 1)
+    print(f"{meta['frames']} frames {w}x{h} ({meta['trajectory']}, seed {meta['seed']}), "
+          f"path {meta['path_length_m']:.1f} m, {t:.3f} s/frame")
+    for r in meta["revisits"]:
+        print(f"revisit ({r['kind']}, heading diff {r['heading_diff_deg']:.0f} deg): frames "
+              f"{r['a'][0]}-{r['a'][1]} and {r['b'][0]}-{r['b'][1]}")
+    for key in ("bag", "gt", "gt_cam", "calib", "gt_map", "meta_file"):
+        print(f"  {res[key]}")
+    return 0
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="render a synthetic forest sequence as a BotanicGarden-layout bag",
+                       description="Ray-cast a synthetic forest (uneven ground, trunks, bushes, logs) seen by the "
+                                   "BotanicGarden RGB stereo rig on a ground robot at ~1 m/s, and write "
+                                   "DIR/N.bag, N.gt.tum, N.gt_cam.tum, N.calib.yaml, N.gt_map.ply, N.meta.json. "
+                                   "The same arguments give the same bytes.")
+    p.add_argument("--out", "-o", required=True, help="output folder")
+    p.add_argument("--name", "-n", default="forest", help="file name stem (default forest)")
+    p.add_argument("--frames", "-f", type=int, default=400, help="stereo pairs at 10 Hz (default 400)")
+    p.add_argument("--trajectory", "-t", default="loop", choices=["loop", "figure8", "straight"],
+                   help="loop: closed circuit that re-traverses its start; figure8: crosses itself; straight")
+    p.add_argument("--seed", "-s", type=int, default=0, help="world and noise seed (default 0)")
+    p.add_argument("--scale", type=float, default=0.5, choices=[1.0, 0.5, 0.25],
+                   help="image scale of the 960x600 calibration (default 0.5 = 480x300)")
+    p.add_argument("--blur", type=int, default=0, metavar="K",
+                   help="horizontal motion blur kernel size applied to both images (default 0 = none)")
+    p.add_argument("--exposure-jitter", type=float, default=0.0, metavar="G",
+                   help="per-frame auto-exposure gain in [1-G, 1+G], slightly different per camera (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_synth)

@@ -1,0 +1,12 @@
+"""Synthetic forest sequences, our test data and the embedded demo.
+
+`ForestWorld` (world.py) is the deterministic scene + trajectory + stereo rig with a ray-cast
+renderer (`render`, `depth`); `synthesize` (writer.py) writes a BotanicGarden-layout bag with
+ground truth, calibration, a ground-truth scan and metadata. Geometry is in scene.py, the
+trajectories in path.py, the world-fixed textures in textures.py.
+"""
+
+from forestslam.synth.world import ForestWorld
+from forestslam.synth.writer import synthesize
+
+__all__ = ["ForestWorld", "synthesize"]

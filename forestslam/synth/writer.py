@@ -1,0 +1,135 @@
+"""`synthesize`: render a synthetic forest sequence and write it in the BotanicGarden layout.
+
+Writes into `out_dir`: `<name>.bag` (ROS1: two `sensor_msgs/Image` RGB topics and `/gt_poses`
+body poses at twice the image rate, z-up world), `<name>.gt.tum` (body) and `<name>.gt_cam.tum`
+(left camera) at the image stamps, `<name>.calib.yaml` (the scaled BotanicGarden calibration),
+`<name>.gt_map.ply` (dense ground-truth scan) and `<name>.meta.json` (path length, revisits),
+the last one written last. Same arguments, same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from forestslam.synth.path import KINDS
+from forestslam.synth.world import CAMERA_HEIGHT_M, GT_RATE_FACTOR, ForestWorld
+from forestslam.trajectory import Trajectory
+from frontend.io import atomic_path, write_text_atomic
+
+log = logging.getLogger(__name__)
+
+GENERATOR = "forestslam.synth/1"
+
+
+def write_point_cloud_ply(path: str | os.PathLike, points: np.ndarray, colors_u8: np.ndarray) -> None:
+    """Binary PLY with colours via Open3D, written atomically."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    pcd.colors = o3d.utility.Vector3dVector(np.asarray(colors_u8, dtype=np.float64) / 255.0)
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False, compressed=False, print_progress=False):
+            raise OSError(f"Open3D could not write {path}")
+
+
+def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: str = "loop", seed: int = 0,
+               scale: float = 0.5, blur: int = 0, exposure_jitter: float = 0.0, progress: bool = True, *,
+               still_s: float = 1.0, map_spacing: float = 0.05, map_radius: float = 15.0,
+               map_max_height: float = 8.0, nthreads: int = 0) -> dict[str, Any]:
+    """Render `frames` stereo pairs of a synthetic forest and write the sequence files (see module doc).
+
+    `still_s` (stationary start), `map_*` (ground-truth scan density, reach and height)
+    and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks. Returns the written
+    paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `meta_file`) and the metadata (`meta`)."""
+    from tqdm import tqdm
+
+    from forestslam.bagio import write_stereo_bag
+    from forestslam.config import load_config
+    from forestslam.paths import config_path
+
+    if trajectory not in KINDS:
+        raise ValueError(f"trajectory must be one of {', '.join(KINDS)}, got {trajectory!r}")
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    if not 0.0 <= exposure_jitter < 1.0:
+        raise ValueError(f"exposure jitter must be in [0, 1), got {exposure_jitter}")
+    if blur < 0:
+        raise ValueError(f"blur kernel size must be >= 0, got {blur}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = load_config(config_path("botanic_garden.yaml")).dataset
+
+    t_start = time.perf_counter()
+    world = ForestWorld(frames, trajectory, seed, scale, still_s=still_s, nthreads=nthreads)
+    world.scene  # noqa: B018 -- build the scene now, for the timing below
+    calib = world.calibration
+    t_world = time.perf_counter() - t_start
+    paths = {k: out / f"{name}{ext}" for k, ext in (
+        ("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
+        ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))}
+
+    comment = [f"synthetic forest {trajectory}, seed {seed}, scale {scale}; T_body_cam in {paths['calib'].name}"]
+    Trajectory(world.stamps, world.T_w_body, "body", comment).write_tum(paths["gt"])
+    Trajectory(world.stamps, world.T_w_left, "left_camera", comment).write_tum(paths["gt_cam"])
+    calib_doc = {"calibration": calib.to_config().model_dump(mode="json")}
+    write_text_atomic(paths["calib"], "# written by forest-slam synth\n" + yaml.safe_dump(calib_doc, sort_keys=False))
+
+    t0 = time.perf_counter()
+    points, colors = world.ground_truth_scan(map_spacing, map_radius, map_max_height)
+    write_point_cloud_ply(paths["gt_map"], points, colors)
+    t_map = time.perf_counter() - t0
+
+    def frame_stream():
+        for i in tqdm(range(frames), desc=f"synth {name}", unit="frame", disable=not progress):
+            left, right = world.render(i, blur=blur, exposure_jitter=exposure_jitter)
+            yield float(world.stamps[i]), left, right
+
+    gt_stream = ((float(t), T) for t, T in zip(world.gt_stamps, world.gt_T_w_body))
+    t0 = time.perf_counter()
+    counts = write_stereo_bag(paths["bag"], frame_stream(), gt_stream, left_topic=dataset.left_topic,
+                              right_topic=dataset.right_topic, gt_topic=dataset.gt_topic or "/gt_poses",
+                              encoding="rgb8", version="ros1")
+    t_render = time.perf_counter() - t0
+
+    w, h = calib.image_size
+    meta = {
+        "generator": GENERATOR,
+        "name": name,
+        "frames": int(frames),
+        "fps": world.fps,
+        "trajectory": trajectory,
+        "seed": int(seed),
+        "scale": float(scale),
+        "image_size": [int(w), int(h)],
+        "blur": int(blur),
+        "exposure_jitter": float(exposure_jitter),
+        "start_stamp_s": float(world.stamps[0]),
+        "duration_s": float(world.stamps[-1] - world.stamps[0]),
+        "still_s": float(still_s),
+        "path_length_m": round(world.path_length_m, 6),                 # body (gt.tum)
+        "camera_path_length_m": round(Trajectory(world.stamps, world.T_w_left).path_length(), 6),
+        "circuit_m": None if not np.isfinite(world.path.circuit) else round(world.path.circuit, 6),
+        "camera_height_m": CAMERA_HEIGHT_M,
+        "revisits": world.revisit_ranges(),
+        "topics": {"left": dataset.left_topic, "right": dataset.right_topic, "gt": dataset.gt_topic,
+                   "gt_rate_hz": world.fps * GT_RATE_FACTOR},
+        "messages": counts,
+        "world": {**world.scene.counts, "extent_m": [round(float(x), 6) for x in world.scene.extent],
+                  "sun_dir": [round(float(x), 6) for x in world.sun_dir]},
+        "gt_map": {"points": int(len(points)), "spacing_m": float(map_spacing), "radius_m": float(map_radius),
+                   "max_height_m": float(map_max_height)},
+        "files": {k: p.name for k, p in paths.items()},
+    }
+    write_text_atomic(paths["meta_file"], json.dumps(meta, indent=2) + "\n")
+    log.info("synthetic %s: %d frames in %.1f s (%.3f s/frame; world %.1f s, scan %.1f s), path %.1f m, %s",
+             name, frames, t_render, t_render / frames, t_world, t_map, world.path_length_m, paths["bag"])
+    return {**paths, "meta": meta, "timing_s": {"world": t_world, "gt_map": t_map, "frames": t_render}}

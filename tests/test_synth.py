@@ -1,0 +1,218 @@
+"""Synthetic forest: same seed same bytes, BotanicGarden bag layout, self-consistent ground truth
+(scan points land at the ray-cast depth of the rendered frames), textured images, revisits."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from forestslam.calibration import StereoCalibration
+from forestslam.config import load_config
+from forestslam.synth import ForestWorld, synthesize
+from forestslam.synth.path import RobotPath
+from forestslam.trajectory import Trajectory
+from frontend.geometry import inv_T, make_T, pose_error, transform_points
+
+# a tiny sequence: 240x150, 8 frames, moving from the third frame on
+ARGS = dict(frames=8, trajectory="loop", seed=3, scale=0.25)
+OPTS = dict(still_s=0.2, map_spacing=0.1, map_radius=8.0, progress=False)
+FILES = ("bag", "gt", "gt_cam", "calib", "gt_map", "meta_file")
+
+
+def _sha(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    a = synthesize(tmp_path_factory.mktemp("a"), "forest", **ARGS, **OPTS)
+    b = synthesize(tmp_path_factory.mktemp("b"), "forest", **ARGS, **OPTS)
+    return a, b
+
+
+@pytest.fixture(scope="module")
+def world():
+    return ForestWorld(ARGS["frames"], ARGS["trajectory"], ARGS["seed"], ARGS["scale"], still_s=OPTS["still_s"])
+
+
+def _calib(res) -> StereoCalibration:
+    return StereoCalibration.from_config(load_config(calibration=res["calib"]).calibration)
+
+
+def _read_bag(path):
+    from rosbags.highlevel import AnyReader
+
+    from forestslam.bagio import decode_image, header_stamp_s, pose_from_msg
+
+    out: dict[str, list] = {}
+    with AnyReader([path]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.msgtype.endswith("Image"):
+                item = (header_stamp_s(msg.header), msg.encoding, decode_image(msg, conn.topic))
+            else:
+                item = (header_stamp_s(msg.header), pose_from_msg(msg))
+            out.setdefault(conn.topic, []).append(item)
+    return types, out
+
+
+def test_same_seed_gives_the_same_bytes(runs):
+    a, b = runs
+    for key in FILES:
+        assert a[key].stat().st_size > 0
+        assert _sha(a[key]) == _sha(b[key]), key
+
+
+def test_bag_has_the_botanic_garden_layout_and_holds_the_rendered_frames(runs, world):
+    res = runs[0]
+    types, msgs = _read_bag(res["bag"])
+    left, right, gt = "/dalsa_rgb/left/image_raw", "/dalsa_rgb/right/image_raw", "/gt_poses"
+    assert types == {left: "sensor_msgs/msg/Image", right: "sensor_msgs/msg/Image",
+                     gt: "geometry_msgs/msg/PoseStamped"}
+    n = ARGS["frames"]
+    assert len(msgs[left]) == len(msgs[right]) == n
+    assert len(msgs[gt]) == 2 * n - 1                     # ground truth at twice the image rate
+    stamps = np.array([m[0] for m in msgs[left]])
+    np.testing.assert_allclose(stamps, 1000.0 + 0.1 * np.arange(n), atol=1e-9)
+    np.testing.assert_allclose([m[0] for m in msgs[right]], stamps, atol=1e-9)
+    assert {m[1] for m in msgs[left] + msgs[right]} == {"rgb8"}
+    assert msgs[left][0][2].shape == (150, 240, 3)
+    # every second pose is at an image stamp and equals the body ground truth there
+    body = Trajectory.read_tum(res["gt"])
+    for k in range(n):
+        t, T = msgs[gt][2 * k]
+        assert abs(t - body.stamps[k]) < 1e-9
+        dt, dr = pose_error(T, body.poses[k])
+        assert dt < 1e-6 and dr < 1e-4
+    # the bag holds exactly what the world renders (so a rebuilt world can serve as ground truth)
+    for i in (0, n - 1):
+        L, R = world.render(i)
+        assert np.array_equal(msgs[left][i][2], L)
+        assert np.array_equal(msgs[right][i][2], R)
+
+
+def test_camera_ground_truth_is_body_ground_truth_times_T_body_cam(runs):
+    res = runs[0]
+    body = Trajectory.read_tum(res["gt"])
+    cam = Trajectory.read_tum(res["gt_cam"])
+    assert body.frame == "body" and cam.frame == "left_camera"
+    calib = _calib(res)
+    np.testing.assert_allclose(cam.stamps, body.stamps)
+    for Tb, Tc in zip(body.poses, cam.poses):
+        dt, dr = pose_error(Tb @ calib.T_body_cam, Tc)
+        assert dt < 1e-6 and dr < 1e-4
+    meta = json.loads(res["meta_file"].read_text())
+    assert meta["frames"] == ARGS["frames"] and meta["seed"] == ARGS["seed"] and meta["trajectory"] == "loop"
+    assert meta["image_size"] == [240, 150] and calib.image_size == (240, 150)
+    assert abs(meta["path_length_m"] - body.path_length()) < 1e-3
+    assert meta["path_length_m"] > 0.02                                  # it starts to move
+    # a stationary start, then ~1 m/s at most
+    steps = np.linalg.norm(np.diff(body.positions, axis=0), axis=1)
+    assert steps[0] == 0.0 and steps.max() < 0.1 + 1e-6
+
+
+def _sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    d = np.where(np.isfinite(img), img, 1e4).astype(np.float32)
+    m = uv.astype(np.float32).reshape(1, -1, 2)
+    return cv2.remap(d, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+
+
+def _depth_agreement(points_w, T_w_c, K, dist, depth):
+    """(share of in-view points that are visible, median |render depth - z| of those, share of
+    in-view points within 2 cm)."""
+    h, w = depth.shape
+    pc = transform_points(inv_T(T_w_c), points_w)
+    pc = pc[(pc[:, 2] > 0.5) & (pc[:, 2] < 12.0)]
+    uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), K, dist)
+    uv = uv.reshape(-1, 2)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    err = _sample_bilinear(depth, uv[inside]) - pc[inside, 2]
+    visible = err > -0.05                       # nothing in front of the point
+    assert inside.sum() > 500
+    return visible.mean(), float(np.median(np.abs(err[visible]))), float(np.mean(np.abs(err) < 0.02))
+
+
+def test_scan_points_land_at_the_ray_cast_depth_of_the_frames(runs, world):
+    import open3d as o3d
+
+    res = runs[0]
+    pcd = o3d.io.read_point_cloud(str(res["gt_map"]))
+    pts = np.asarray(pcd.points)
+    assert len(pts) > 10_000 and pcd.has_colors()
+    calib = _calib(res)
+    cam = Trajectory.read_tum(res["gt_cam"])
+    for i in (0, ARGS["frames"] - 1):
+        for name, pin, T_w_c in (("left", calib.left, cam.poses[i]),
+                                 ("right", calib.right, cam.poses[i] @ calib.T_left_right)):
+            depth = world.depth(i, name)
+            vis, med, close = _depth_agreement(pts, T_w_c, pin.K, pin.dist, depth)
+            assert vis > 0.25, (i, name, vis)
+            assert med < 0.005, (i, name, med)
+            # the check can fail: 5 cm off in the pose, and most points no longer agree
+            _, med_off, close_off = _depth_agreement(pts, T_w_c @ make_T(np.eye(3), [0.05, 0.0, 0.0]),
+                                                     pin.K, pin.dist, depth)
+            assert close_off < 0.6 * close and med_off > 2 * med, (i, name, close, close_off)
+
+
+def test_images_are_textured_everywhere_but_the_sky(world):
+    L, R = world.render(5)
+    for img in (L, R):
+        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        kps = cv2.ORB_create(nfeatures=1000, edgeThreshold=8, patchSize=15).detect(g, None)
+        assert len(kps) > 300
+        cells = {(int(k.pt[0] * 4 / g.shape[1]), int(k.pt[1] * 4 / g.shape[0])) for k in kps}
+        assert len(cells) >= 13                                           # of 16
+        blocks = g[: g.shape[0] // 10 * 10, :].reshape(g.shape[0] // 10, 10, -1, 10).std(axis=(1, 3))
+        depth = world.depth(5)
+        sky = ~np.isfinite(depth[: blocks.shape[0] * 10]).reshape(blocks.shape[0], 10, -1, 10).any(axis=(1, 3))
+        flat = (blocks < 2.0) & ~sky
+        assert flat.mean() < 0.05
+    assert not np.array_equal(world.render(0)[0], L)                     # the camera moved
+
+
+def test_nothing_stands_in_the_corridor_and_the_camera_rides_at_1_3_m(world):
+    from scipy.spatial import cKDTree
+
+    scene = world.scene
+    path = cKDTree(world.path.samples(0.05))
+    obj_v = np.unique(scene.faces[scene.material != 0].ravel())
+    V = scene.vertices[obj_v]
+    low = V[:, 2] < scene.ground_height(V[:, 0], V[:, 1]) + 3.0
+    assert path.query(V[low, :2])[0].min() > 1.0
+    cam = world.T_w_left[:, :3, 3]
+    height = cam[:, 2] - scene.ground_height(cam[:, 0], cam[:, 1])
+    assert np.all((height > 1.1) & (height < 1.5))
+
+
+def test_loop_and_figure8_revisit_their_places():
+    rng = np.random.default_rng(0)
+    loop = RobotPath.make("loop", 60.0, rng)
+    (rv,) = loop.revisits
+    assert rv.kind == "retraverse" and rv.b[0] == pytest.approx(loop.circuit)
+    s = np.linspace(*rv.a, 50)
+    np.testing.assert_allclose(loop.xy(s), loop.xy(s + loop.circuit), atol=1e-6)
+    dyaw = np.angle(np.exp(1j * (loop.heading(s) - loop.heading(s + loop.circuit))))
+    assert np.abs(dyaw).max() < 1e-6
+    assert np.linalg.norm(loop.xy(np.array([0.5 * loop.circuit]))) > 10.0   # it does go somewhere
+
+    f8 = RobotPath.make("figure8", 60.0, rng)
+    cross = [r for r in f8.revisits if r.kind == "crossing"]
+    assert len(cross) == 1
+    s1, s2 = np.mean(cross[0].a), np.mean(cross[0].b)
+    assert s2 - s1 > 20.0
+    np.testing.assert_allclose(f8.xy(np.array([s1])), f8.xy(np.array([s2])), atol=1e-3)
+    dyaw = np.degrees(np.angle(np.exp(1j * (f8.heading(np.array([s1])) - f8.heading(np.array([s2]))))))
+    assert 80.0 < abs(dyaw[0]) < 100.0
+
+    # frame ranges of a longer world (no rendering needed): the re-traversal sees the start again
+    w = ForestWorld(400, "loop", seed=1, scale=0.25)
+    (r,) = w.revisit_ranges()
+    a = w.T_w_left[r["a"][0]:r["a"][1] + 1]
+    b = w.T_w_left[r["b"][0]:r["b"][1] + 1]
+    near = np.linalg.norm(b[:, None, :3, 3] - a[None, :, :3, 3], axis=2).min(axis=1)
+    assert r["a"][0] == 0 and r["b"][1] == 399 and near.max() < 0.06
