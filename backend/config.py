@@ -11,14 +11,39 @@ class BackendConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     enabled: bool = True
+    # --- local bundle adjustment (ORB-SLAM3 LocalMapping style) ---
     window_size: int = Field(10, ge=2)          # local BA: last N keyframes
-    pixel_sigma: float = 1.0                    # stereo observation noise (px)
-    huber_k: float = 1.345                      # robust kernel on stereo factors (in sigmas)
-    chi2_threshold: float = 7.815               # 3 dof, 95 %
+    pixel_sigma: float = Field(1.0, gt=0)       # stereo observation noise (px)
+    huber_k: float = Field(1.345, gt=0)         # robust kernel on stereo factors (in sigmas)
+    chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %
+    chi2_threshold_mono: float = 5.991          # monocular observation outlier test, 2 dof, 95 %
+    use_mono_observations: bool = True          # a re-observation without a stereo match -> projection factor
     min_observations_between: int = 20          # fewer shared landmarks -> add an odometry between factor
-    odometry_sigma_rot_deg: float = 1.0
-    odometry_sigma_trans_m: float = 0.05
-    local_ba_iterations: int = 10
-    solver: Literal["lm"] = "lm"
-    final_ba: bool = False
+    odometry_sigma_rot_deg: float = Field(1.0, gt=0)
+    odometry_sigma_trans_m: float = Field(0.05, gt=0)
+    local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
+    local_ba_relative_tol: float = Field(1e-5, gt=0)  # LM stops when the error decreases by less than this
+    # Re-run LM after outlier removal when at least this fraction of the window's observations was
+    # removed (0 = always, as ORB-SLAM3). The chi2 test at 95 % removes ~5 % of well-modelled
+    # Gaussian observations by itself, which hardly changes the solution.
+    reoptimize_min_fraction: float = Field(0.06, ge=0, le=1)
+    fixed_sigma: float = Field(1e-6, gt=0)      # prior sigma (rad, m) that holds fixed keyframes / the gauge
+    solver: Literal["lm"] = "lm"                # measured against iSAM2 in tools/bench_backend.py
+    min_landmark_depth_m: float = 0.1
     max_landmark_depth_m: float = 40.0
+    # --- global optimisation (pose graph over all keyframes + loops) ---
+    # Consecutive keyframes, relative pose from local BA. Loose on purpose: the sigmas stand for
+    # odometry drift, and a chain that is more confident than its drift would make the robust
+    # loop kernel reject a true loop after a long drift.
+    pose_graph_sigma_rot_deg: float = Field(0.5, gt=0)
+    pose_graph_sigma_trans_m: float = Field(0.05, gt=0)
+    loop_sigma_rot_deg: float = Field(0.5, gt=0)          # default loop noise when add_loop gets none
+    loop_sigma_trans_m: float = Field(0.05, gt=0)
+    loop_kernel: Literal["cauchy", "huber"] = "cauchy"
+    loop_kernel_k: float = Field(3.0, gt=0)               # in sigmas (measured: 1 rejects true loops after strong drift)
+    # The loop kernel's scale is annealed from k*a0 down to k (GNC-style): a true loop with a
+    # large initial residual still pulls the graph, a false one is down-weighted at the end.
+    loop_kernel_annealing: list[float] = Field(default_factory=lambda: [100.0, 10.0, 1.0])
+    global_iterations: int = Field(100, ge=1)
+    final_ba: bool = False                      # full BA over all keyframes and landmarks after the pose graph
+    final_ba_iterations: int = Field(20, ge=1)

@@ -12,11 +12,14 @@ class _Strict(BaseModel):
 
 
 class FeaturesConfig(_Strict):
-    name: str = "aliked+lightglue"          # a name from frontend.features.registry
-    max_keypoints: int = Field(1024, gt=0)
-    nms_radius: int | None = None           # SuperPoint / ALIKED NMS; None = the model's default
-    keypoint_threshold: float | None = None
-    match_threshold: float | None = None    # SuperGlue / LightGlue filter threshold
+    """Feature front end (frontend.features). None means the front end's own default; a preset
+    replaces the settings left at their defaults, and a setting changed here overrides the preset."""
+
+    name: str = "aliked+lightglue"          # a name from frontend.features.available()
+    max_keypoints: int = Field(1024, gt=0)  # ORB: nfeatures
+    nms_radius: int | None = None           # SuperPoint (4) / ALIKED (2) / DISK (window 2r+1) NMS radius
+    keypoint_threshold: float | None = None  # SuperPoint 0.005, ALIKED 0.2 (<= 0: top max_keypoints), DISK 0
+    match_threshold: float | None = None    # SuperGlue 0.2 / LightGlue 0.1 filter; ORB minimum confidence (0)
     sinkhorn_iterations: int = 20           # SuperGlue
     superglue_weights: Literal["outdoor", "indoor"] = "outdoor"
     preset: str | None = None               # e.g. "outdoor_recommended" for superpoint+superglue
@@ -26,6 +29,9 @@ class FeaturesConfig(_Strict):
 
 
 class StereoConfig(_Strict):
+    # "sgbm" measured better than "keypoints" on the synthetic forest (tools/eval_stereo_depth.py,
+    # loop seed 0, 480x300, 6 frames, aliked+lightglue): 90 % vs 67 % of keypoints with depth,
+    # median disparity error 0.21 vs 0.31 px (orb+bf: 79 % vs 33 %, 0.28 vs 0.63 px)
     method: Literal["sgbm", "keypoints"] = "sgbm"
     num_disparities: int = 96
     min_disparity: int = 0
@@ -39,6 +45,9 @@ class StereoConfig(_Strict):
     min_depth_m: float = 0.3
     max_depth_m: float = 40.0
     row_tolerance_px: float = 2.0           # keypoint stereo: max |vL - vR| in rectified images
+    min_texture: float = 1.5                # SGBM: invalid where the grey std in the block is below this (0 = off)
+    pad_left: bool = True                   # SGBM: pad the images on the left so the left border gets disparities
+    subpixel_max_spread_px: float = 1.0     # SGBM at keypoints: max spread of the 4 disparities interpolated
 
 
 class OdometryConfig(_Strict):
@@ -52,8 +61,9 @@ class OdometryConfig(_Strict):
     min_points: int = 6
     min_inliers: int = 15
     # keyframe policy (no per-sequence tuning)
-    kf_min_tracked_ratio: float = 0.5        # new keyframe when fewer than this fraction of the keyframe's points is tracked
+    kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had
     kf_min_inliers: int = 80
+    kf_max_parallax: float = 0.1             # median keypoint displacement since the keyframe, fraction of image width
     kf_max_translation_m: float = 1.0
     kf_max_rotation_deg: float = 10.0
     kf_max_interval_s: float = 2.0
@@ -62,6 +72,7 @@ class OdometryConfig(_Strict):
     max_bridged_frames: int = 5              # motion model bridges at most this many frames
     mono_ransac_px: float = 1.0
     mono_confidence: float = 0.999
+    mono_min_parallax_px: float = 1.0        # median match displacement below this: standing still (no step)
 
 
 class DegradationConfig(_Strict):
