@@ -23,10 +23,11 @@ class BackendConfig(BaseModel):
     odometry_sigma_trans_m: float = Field(0.05, gt=0)
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
     local_ba_relative_tol: float = Field(1e-5, gt=0)  # LM stops when the error decreases by less than this
-    # Re-run LM after outlier removal when at least this fraction of the window's observations was
-    # removed (0 = always, as ORB-SLAM3). The chi2 test at 95 % removes ~5 % of well-modelled
-    # Gaussian observations by itself, which hardly changes the solution.
-    reoptimize_min_fraction: float = Field(0.06, ge=0, le=1)
+    # Re-run LM after outlier removal when a removed observation had chi2 above this: a gross
+    # outlier, whose (Huber-bounded) pull still biases the solution. The tail of well-modelled
+    # Gaussian noise that the 95 % test also removes hardly changes it. 0 = re-run whenever
+    # anything was removed (ORB-SLAM3), which doubles the cost on noisy data.
+    reoptimize_chi2: float = Field(50.0, ge=0)
     fixed_sigma: float = Field(1e-6, gt=0)      # prior sigma (rad, m) that holds fixed keyframes / the gauge
     solver: Literal["lm"] = "lm"                # measured against iSAM2 in tools/bench_backend.py
     min_landmark_depth_m: float = 0.1
@@ -43,7 +44,7 @@ class BackendConfig(BaseModel):
     loop_kernel_k: float = Field(3.0, gt=0)               # in sigmas (measured: 1 rejects true loops after strong drift)
     # The loop kernel's scale is annealed from k*a0 down to k (GNC-style): a true loop with a
     # large initial residual still pulls the graph, a false one is down-weighted at the end.
-    loop_kernel_annealing: list[float] = Field(default_factory=lambda: [100.0, 10.0, 1.0])
+    loop_kernel_annealing: list[float] = Field(default_factory=lambda: [100.0, 10.0, 1.0], min_length=1)
     global_iterations: int = Field(100, ge=1)
     final_ba: bool = False                      # full BA over all keyframes and landmarks after the pose graph
     final_ba_iterations: int = Field(20, ge=1)

@@ -1,0 +1,171 @@
+"""GTSAM factor-graph building blocks of the back end: keys, noise models, the bundle-adjustment
+graph over keyframe poses X(i) and landmarks L(j), and the outlier test of its observations.
+
+GTSAM conventions used here (checked in tests/test_backend.py): a `Pose3` variable is the camera in
+the world (T_w_c) and `StereoCamera` / `PinholeCamera` project with the OpenCV z-forward frame, so
+our T_w_c matrices go in and out unchanged. Pose3 tangent vectors are (rx, ry, rz, tx, ty, tz).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from backend.config import BackendConfig
+from backend.tracks import Tracks
+from frontend.types import StereoCamera
+
+log = logging.getLogger(__name__)
+
+__all__ = ["L", "X", "Between", "FactorModels", "BAProblem", "build_ba_problem", "observation_chi2",
+           "pose_sigmas", "run_lm"]
+
+
+def pose_sigmas(rot_rad: float, trans_m: float) -> np.ndarray:
+    """(6,) Pose3 sigmas in GTSAM's tangent order (rotation first)."""
+    return np.array([rot_rad] * 3 + [trans_m] * 3, dtype=float)
+
+
+@dataclass
+class Between:
+    """A relative-pose constraint T_a_b between keyframes a and b (maps points in b to a)."""
+
+    a: int
+    b: int
+    T_a_b: np.ndarray
+    noise: gtsam.noiseModel.Base
+
+    def factor(self) -> gtsam.BetweenFactorPose3:
+        return gtsam.BetweenFactorPose3(X(self.a), X(self.b), gtsam.Pose3(self.T_a_b), self.noise)
+
+
+class FactorModels:
+    """One calibration and one noise model per factor kind, declared once."""
+
+    def __init__(self, cfg: BackendConfig, camera: StereoCamera) -> None:
+        self.cfg = cfg
+        self.camera = camera
+        self.K_stereo = gtsam.Cal3_S2Stereo(camera.fx, camera.fy, 0.0, camera.cx, camera.cy, camera.baseline)
+        self.K_mono = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
+        self.stereo = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.pixel_sigma))
+        self.mono = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma))
+        self.fixed = gtsam.noiseModel.Isotropic.Sigma(6, cfg.fixed_sigma)
+        self.odometry = gtsam.noiseModel.Diagonal.Sigmas(
+            pose_sigmas(np.radians(cfg.odometry_sigma_rot_deg), cfg.odometry_sigma_trans_m))
+        self.pose_graph = gtsam.noiseModel.Diagonal.Sigmas(
+            pose_sigmas(np.radians(cfg.pose_graph_sigma_rot_deg), cfg.pose_graph_sigma_trans_m))
+        self.loop_sigmas = pose_sigmas(np.radians(cfg.loop_sigma_rot_deg), cfg.loop_sigma_trans_m)
+
+    def loop_noise(self, sigmas: np.ndarray, scale: float = 1.0) -> gtsam.noiseModel.Base:
+        """Robust loop noise (Cauchy or Huber with k = cfg.loop_kernel_k * scale sigmas)."""
+        k = self.cfg.loop_kernel_k * scale
+        est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if self.cfg.loop_kernel == "cauchy"
+               else gtsam.noiseModel.mEstimator.Huber.Create(k))
+        return gtsam.noiseModel.Robust.Create(est, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, float)))
+
+    def observation_factor(self, obs, lm: int):
+        """GenericStereoFactor3D for a stereo observation, GenericProjectionFactorCal3_S2 otherwise."""
+        if obs.is_stereo:
+            return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(obs.uL, obs.uR, obs.v), self.stereo,
+                                               X(obs.kf_id), L(lm), self.K_stereo)
+        return gtsam.GenericProjectionFactorCal3_S2(np.array([obs.uL, obs.v]), self.mono,
+                                                    X(obs.kf_id), L(lm), self.K_mono)
+
+
+@dataclass
+class BAProblem:
+    """A bundle-adjustment graph with its initial values and the observations it contains."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    obs: list[tuple[int, int]]           # (landmark, kf id) of every observation factor
+    variable_kfs: list[int]              # poses that are optimised (others in the graph are held)
+    fixed_kfs: list[int]
+    landmarks: list[int]
+
+
+def build_ba_problem(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels,
+                     variable_kfs: Iterable[int], fixed_kfs: Iterable[int], landmarks: Iterable[int],
+                     betweens: Iterable[Between] = (), priors: dict[int, np.ndarray] | None = None,
+                     extra_factors: Iterable = ()) -> BAProblem:
+    """Observation factors of `landmarks` (all their observers must be in variable_kfs | fixed_kfs),
+    tight priors holding `fixed_kfs`, `priors` (kf -> T_w_c, tight) on variable poses, between
+    factors whose both ends are in the graph, and `extra_factors` as they are."""
+    variable_kfs = list(variable_kfs)
+    fixed_kfs = list(fixed_kfs)
+    landmarks = list(landmarks)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    in_graph = set(variable_kfs) | set(fixed_kfs)
+    for k in variable_kfs + fixed_kfs:
+        values.insert(X(k), gtsam.Pose3(poses[k]))
+    for k in fixed_kfs:
+        graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(poses[k]), models.fixed))
+    for k, T in (priors or {}).items():
+        if k in in_graph:
+            graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T), models.fixed))
+    obs_list: list[tuple[int, int]] = []
+    use_mono = models.cfg.use_mono_observations
+    for lm in landmarks:
+        values.insert(L(lm), tracks.point_w(lm))
+        for kf_id, o in tracks.observations(lm).items():
+            if not (use_mono or o.is_stereo):
+                continue
+            graph.add(models.observation_factor(o, lm))
+            obs_list.append((lm, kf_id))
+    for b in betweens:
+        if b.a in in_graph and b.b in in_graph:
+            graph.add(b.factor())
+    for f in extra_factors:
+        graph.add(f)
+    return BAProblem(graph, values, obs_list, variable_kfs, fixed_kfs, landmarks)
+
+
+def run_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+           relative_tol: float = 1e-8) -> tuple[gtsam.Values, float, float, int]:
+    """Levenberg-Marquardt; returns (result, error before, error after, iterations)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_tol)
+    params.setAbsoluteErrorTol(1e-12)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    e0 = graph.error(values)
+    result = opt.optimize()
+    return result, e0, graph.error(result), opt.iterations()
+
+
+def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[int, np.ndarray],
+                     obs: list[tuple[int, int]], camera: StereoCamera, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Squared whitened reprojection error (non-robust) of each (landmark, kf) observation, and
+    whether it is a stereo observation. A point at or behind the camera gets chi2 = inf."""
+    n = len(obs)
+    if n == 0:
+        return np.zeros(0), np.zeros(0, bool)
+    P = np.empty((n, 3))
+    R = np.empty((n, 3, 3))
+    t = np.empty((n, 3))
+    meas = np.empty((n, 3))
+    for r, (lm, kf) in enumerate(obs):
+        o = tracks.observations(lm)[kf]
+        T = poses[kf]
+        R[r] = T[:3, :3]
+        t[r] = T[:3, 3]
+        P[r] = points[lm]
+        meas[r] = (o.uL, o.uR, o.v)
+    p_c = np.einsum("nji,nj->ni", R, P - t)          # R^T (p_w - t): world -> camera
+    z = p_c[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uL = camera.fx * p_c[:, 0] / z + camera.cx
+        v = camera.fy * p_c[:, 1] / z + camera.cy
+        uR = uL - camera.fx * camera.baseline / z
+    stereo = ~np.isnan(meas[:, 1])
+    e = np.stack([uL - meas[:, 0], np.where(stereo, uR - meas[:, 1], 0.0), v - meas[:, 2]], axis=1) / sigma
+    chi2 = np.sum(e * e, axis=1)
+    chi2[~(z > 0)] = np.inf
+    return chi2, stereo

@@ -1,0 +1,166 @@
+"""Local bundle adjustment (ORB-SLAM3 LocalMapping::LocalBundleAdjustment) with GTSAM.
+
+The window is the last N keyframes and the landmarks they see; every other keyframe that observes
+one of those landmarks enters the graph held fixed (tight prior), and so does the gauge keyframe.
+After a robust (Huber) Levenberg-Marquardt pass, observations whose non-robust whitened error
+exceeds the chi-square threshold (or that fall behind the camera) are removed and, when gross
+outliers were among them, LM runs again without them. Landmark culling follows in `cull_landmarks`.
+
+Why LM on the window and not iSAM2 (tools/bench_backend.py measures both on a synthetic forward
+run, ~500 stereo observations per keyframe): on 150 keyframes iSAM2 over the whole map cost the
+same per keyframe and was as accurate, but on 300 keyframes it stopped with an indeterminant
+system (Gauss-Newton and Dogleg alike) where damped LM on the window carries on. The window's
+cost is bounded by construction (it does not grow with the map), outlier removal and fixed
+keyframes are plain graph edits, and a pose-graph correction that moves the whole map needs no
+re-elimination of an incremental tree.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend.graph import L, X, Between, FactorModels, build_ba_problem, observation_chi2, run_lm
+from backend.tracks import Tracks
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LocalBAStats:
+    """What one `Backend.add_keyframe` did (time_ms covers association, local BA and culling)."""
+
+    kf_id: int
+    time_ms: float = 0.0
+    optimize_ms: float = 0.0            # the LM passes alone
+    n_keyframes_window: int = 0         # optimised poses
+    n_fixed: int = 0                    # keyframes held fixed
+    n_landmarks_window: int = 0
+    n_observations: int = 0             # observation factors in the first pass
+    n_new_landmarks: int = 0
+    n_reobserved: int = 0               # this keyframe's observations of existing landmarks
+    n_removed: int = 0                  # outlier observations removed
+    n_culled: int = 0                   # landmarks dropped
+    between_added: int = 0              # odometry between factors added for poorly connected keyframes
+    error_before: float = 0.0
+    error_after: float = 0.0
+    iterations: int = 0
+    ok: bool = True                     # False when LM failed and the estimates were left as they were
+
+
+def usable_landmark(tracks: Tracks, lm: int) -> bool:
+    """A landmark enters BA once two keyframes observe it and at least one of them in stereo."""
+    obs = tracks.observations(lm)
+    return len(obs) >= 2 and any(o.is_stereo for o in obs.values())
+
+
+def move_with_anchor(tracks: Tracks, landmarks, old_poses: dict[int, np.ndarray],
+                     new_poses: dict[int, np.ndarray]) -> None:
+    """Move landmarks rigidly with their anchor keyframe (those whose anchor is in old_poses)."""
+    corr: dict[int, np.ndarray] = {}
+    for lm in landmarks:
+        a = tracks.anchor(lm)
+        if a not in old_poses:
+            continue
+        C = corr.get(a)
+        if C is None:
+            C = corr[a] = new_poses[a] @ np.linalg.inv(old_poses[a])
+        p = tracks.point_w(lm)
+        tracks.set_point_w(lm, C[:3, :3] @ p + C[:3, 3])
+
+
+def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window: list[int],
+                            gauge_kf: int, betweens: list[Between], models: FactorModels,
+                            stats: LocalBAStats) -> None:
+    """Optimise the poses of `window` (except the gauge keyframe) and their landmarks in place."""
+    cfg = models.cfg
+    window_set = set(window)
+    local_lms: set[int] = set()
+    touched: set[int] = set()
+    for k in window:
+        for lm in tracks.landmarks_of_keyframe(k):
+            touched.add(lm)
+            if usable_landmark(tracks, lm):
+                local_lms.add(lm)
+    fixed: set[int] = set()
+    for lm in local_lms:
+        fixed.update(tracks.observations(lm))
+    fixed -= window_set
+    for b in betweens:                       # keep odometry links to keyframes outside the window
+        if (b.a in window_set) != (b.b in window_set):
+            fixed.add(b.b if b.a in window_set else b.a)
+    variable = set(window_set)
+    if gauge_kf in variable:
+        variable.discard(gauge_kf)
+        fixed.add(gauge_kf)
+    if not fixed and variable:               # nothing outside holds the window: fix its oldest keyframe
+        oldest = min(variable, key=window.index)
+        variable.discard(oldest)
+        fixed.add(oldest)
+    stats.n_keyframes_window = len(variable)
+    stats.n_fixed = len(fixed)
+    stats.n_landmarks_window = len(local_lms)
+    if not variable:
+        return
+    variable_l = sorted(variable)
+    fixed_l = sorted(fixed)
+    old_poses = {k: poses[k].copy() for k in variable_l}
+    t0 = time.perf_counter()
+    n_removed_total = 0
+    lms = sorted(local_lms)
+    for pass_no in range(2):
+        prob = build_ba_problem(tracks, poses, models, variable_l, fixed_l, lms, betweens)
+        if pass_no == 0:
+            stats.n_observations = len(prob.obs)
+        try:
+            result, e0, e1, iters = run_lm(prob.graph, prob.values, cfg.local_ba_iterations, cfg.local_ba_relative_tol)
+        except RuntimeError as e:          # e.g. an indeterminant system: keep the estimates
+            log.warning("local BA at keyframe %d failed (%s); estimates kept", stats.kf_id, e)
+            stats.ok = False
+            break
+        if pass_no == 0:
+            stats.error_before = e0
+        stats.error_after = e1
+        stats.iterations += iters
+        for k in variable_l:
+            poses[k] = result.atPose3(X(k)).matrix()
+        for lm in lms:
+            tracks.set_point_w(lm, result.atPoint3(L(lm)))
+        # outlier observations: non-robust chi2 of every observation factor in the graph
+        points = {lm: tracks.point_w(lm) for lm in lms}
+        chi2, stereo = observation_chi2(tracks, poses, points, prob.obs, models.camera, cfg.pixel_sigma)
+        bad = np.where(stereo, chi2 > cfg.chi2_threshold, chi2 > cfg.chi2_threshold_mono)
+        for r in np.flatnonzero(bad):
+            lm, kf = prob.obs[r]
+            tracks.remove_observation(lm, kf)
+        n_bad = int(bad.sum())
+        n_removed_total += n_bad
+        if pass_no == 1 or not np.any(chi2[bad] > cfg.reoptimize_chi2):
+            break
+        lms = [lm for lm in lms if usable_landmark(tracks, lm)]
+    stats.n_removed = n_removed_total
+    stats.optimize_ms = (time.perf_counter() - t0) * 1e3
+    # landmarks that were not optimised (seen once so far) move with their anchor keyframe
+    move_with_anchor(tracks, [lm for lm in touched - local_lms if lm in tracks and tracks.n_obs(lm) > 0],
+                     old_poses, poses)
+
+
+def cull_landmarks(tracks: Tracks, candidates, newest_kf: int) -> int:
+    """Drop landmarks with fewer than two observations, or none in stereo (a monocular-only track
+    has no depth of its own). A landmark seen only by the newest keyframe is kept: the next
+    keyframe can still re-observe it (association is to the previous keyframe only, so a landmark
+    that the next keyframe misses is dropped then). Returns the number dropped."""
+    n = 0
+    for lm in candidates:
+        if lm not in tracks:
+            continue
+        obs = tracks.observations(lm)
+        keep = len(obs) >= 2 or (len(obs) == 1 and newest_kf in obs)
+        if keep and any(o.is_stereo for o in obs.values()):
+            continue
+        tracks.remove_landmark(lm)
+        n += 1
+    return n

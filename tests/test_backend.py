@@ -1,0 +1,271 @@
+"""Back end: GTSAM conventions, landmark tracks, local BA from perturbed poses (with and without
+gross outliers), graph connectivity without shared landmarks, loop factors and the pose graph."""
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import L, X
+from scipy.spatial.transform import Rotation
+
+from backend import Backend, LocalBAStats
+from backend.config import BackendConfig
+from backend.graph import FactorModels, observation_chi2
+from backend.simulate import default_camera, forward_trajectory, landmarks_ahead, make_sequence, perturb
+from backend.tracks import Observation, Tracks
+from frontend.geometry import inv_T, make_T, pose_error, transform_points
+
+CAM = default_camera()
+
+
+def _scene(n_kf=12, n_pts=300, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = forward_trajectory(n_kf)
+    pts = landmarks_ahead(poses[0], CAM, n_pts, rng)
+    fe = [poses[0]] + [perturb(T, rng, 0.10, 2.0) for T in poses[1:]]   # 10 cm, 2 deg; first = truth (gauge)
+    return rng, poses, pts, fe
+
+
+def _run(seq, cfg=None, global_opt=True):
+    be = Backend(cfg or BackendConfig(), seq.camera)
+    stats = [be.add_keyframe(kf) for kf in seq.keyframes]
+    if global_opt:
+        be.optimize_global()
+    return be, stats
+
+
+def _max_errors(poses_true, est):
+    e = [pose_error(poses_true[k], est[k]) for k in range(len(poses_true))]
+    return max(d for d, _ in e), max(a for _, a in e)
+
+
+# --- conventions -------------------------------------------------------------------------------
+def test_gtsam_stereo_camera_uses_T_w_c_and_opencv_frame():
+    T_w_c = make_T(Rotation.from_euler("xyz", [3, -10, 5], degrees=True).as_matrix(), [1.0, -2.0, 0.5])
+    p_c = np.array([0.7, -0.4, 6.0])
+    p_w = transform_points(T_w_c, p_c)[0]
+    K = gtsam.Cal3_S2Stereo(CAM.fx, CAM.fy, 0.0, CAM.cx, CAM.cy, CAM.baseline)
+    sp = gtsam.StereoCamera(gtsam.Pose3(T_w_c), K).project(p_w)
+    uL = CAM.fx * p_c[0] / p_c[2] + CAM.cx
+    assert sp.uL() == pytest.approx(uL, abs=1e-9)
+    assert sp.uR() == pytest.approx(uL - CAM.fx * CAM.baseline / p_c[2], abs=1e-9)
+    assert sp.v() == pytest.approx(CAM.fy * p_c[1] / p_c[2] + CAM.cy, abs=1e-9)
+
+
+def test_observation_chi2_is_the_whitened_error_of_the_stereo_and_projection_factors():
+    T_w_c = make_T(Rotation.from_euler("y", 7, degrees=True).as_matrix(), [0.2, 0.1, -0.3])
+    p_w = transform_points(T_w_c, [0.5, 0.2, 5.0])[0]
+    tracks = Tracks()
+    cfg = BackendConfig(pixel_sigma=0.7)
+    models = FactorModels(cfg, CAM)
+    lm_s = tracks.new_landmark(p_w, Observation(0, 0, 300.0, 280.0, 170.0))       # stereo, off by pixels
+    lm_m = tracks.new_landmark(p_w + 0.1, Observation(0, 1, 310.0, math.nan, 160.0))  # monocular
+    chi2, stereo = observation_chi2(tracks, {0: T_w_c}, {lm_s: p_w, lm_m: p_w + 0.1}, [(lm_s, 0), (lm_m, 0)],
+                                    CAM, cfg.pixel_sigma)
+    assert stereo.tolist() == [True, False]
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose3(T_w_c))
+    v.insert(L(lm_s), p_w)
+    v.insert(L(lm_m), p_w + 0.1)
+    for r, lm in enumerate((lm_s, lm_m)):
+        f = models.observation_factor(tracks.observations(lm)[0], lm)
+        white = f.unwhitenedError(v) / cfg.pixel_sigma
+        assert chi2[r] == pytest.approx(float(white @ white), rel=1e-9)
+        assert chi2[r] > 1.0
+
+
+# --- tracks and local BA -----------------------------------------------------------------------
+def test_landmarks_persist_across_keyframes_and_sit_at_the_true_points():
+    rng, poses, pts, _ = _scene()
+    seq = make_sequence(poses, pts, CAM, rng)
+    be, _ = _run(seq)
+    ids, P = be.landmarks()
+    assert len(ids) > 150
+    tr = be.tracks
+    longest = 0
+    for lm, p in zip(ids.tolist(), P):
+        obs = tr.observations(lm)
+        true_ids = {int(seq.landmark_ids[k][o.kp_index]) for k, o in obs.items()}
+        assert len(true_ids) == 1                          # one landmark = one true point
+        np.testing.assert_allclose(p, pts[true_ids.pop()], atol=1e-4)   # float32 keypoints
+        assert sorted(obs) == list(range(min(obs), max(obs) + 1))   # re-observed by consecutive keyframes
+        longest = max(longest, len(obs))
+    assert longest == len(poses)
+    assert be.metrics()["observations"] == sum(len(tr.observations(lm)) for lm in ids.tolist())
+
+
+def test_local_ba_and_global_optimisation_recover_true_poses_from_perturbed_odometry():
+    rng, poses, pts, fe = _scene()
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
+    assert _max_errors(poses, fe)[0] > 0.09               # the start really is off
+    be, stats = _run(seq, global_opt=False)
+    assert all(isinstance(s, LocalBAStats) and s.ok for s in stats)
+    assert stats[-1].n_keyframes_window == BackendConfig().window_size and stats[-1].n_fixed >= 1
+    d, a = _max_errors(poses, be.keyframe_poses())        # local BA alone
+    assert d < 1e-3 and a < 0.01
+    be.optimize_global()
+    d, a = _max_errors(poses, be.keyframe_poses())
+    assert d < 1e-3 and a < 0.01
+    m = be.metrics()
+    assert m["removed_outliers"] == 0 and m["odometry_between_factors"] == 0 and m["keyframes"] == len(poses)
+
+
+def test_robust_kernel_and_outlier_removal_survive_ten_percent_gross_outliers():
+    rng, poses, pts, fe = _scene(seed=1)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, outlier_fraction=0.10)
+    n_outl = sum(int(o.sum()) for o in seq.outlier)
+    assert n_outl > 100
+    be, _ = _run(seq)
+    d, a = _max_errors(poses, be.keyframe_poses())
+    assert d < 0.01 and a < 0.1
+    assert be.metrics()["removed_outliers"] > 0.5 * n_outl
+    tr = be.tracks
+    left = [seq.outlier[k][o.kp_index] for lm in tr.ids() for k, o in tr.observations(lm).items()
+            if tr.n_obs(lm) >= 2]
+    assert np.mean(left) < 0.01                            # what stays in the map is (nearly) outlier-free
+
+
+def test_monocular_reobservations_keep_tracks_alive():
+    rng, poses, pts, fe = _scene(seed=2)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, mono_fraction=0.3)
+    be, _ = _run(seq)
+    d, a = _max_errors(poses, be.keyframe_poses())
+    assert d < 1e-3 and a < 0.01
+    tr = be.tracks
+    n_mono = sum(not o.is_stereo for lm in tr.ids() for o in tr.observations(lm).values())
+    assert n_mono > 100
+    be_no = Backend(BackendConfig(use_mono_observations=False), CAM)
+    for kf in seq.keyframes:
+        be_no.add_keyframe(kf)
+    assert be_no.metrics()["observations"] < be.metrics()["observations"] - n_mono // 2
+
+
+def test_keyframe_sharing_no_landmark_gets_an_odometry_between_factor():
+    rng, poses, pts, fe = _scene(n_kf=10, seed=3)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
+    m = 5
+    seq.keyframes[m].matches_prev = None                   # association lost: only new landmarks
+    be, stats = _run(seq)
+    assert stats[m].n_reobserved == 0 and stats[m].between_added == 1
+    est = be.keyframe_poses()
+    assert all(np.isfinite(T).all() for T in est.values())
+    d, a = _max_errors(poses[:m], est)                     # before the break: exact
+    assert d < 1e-3 and a < 0.01
+    for k in range(m + 1, len(poses)):                     # after it: exact relative to keyframe m
+        dd, aa = pose_error(inv_T(poses[m]) @ poses[k], inv_T(est[m]) @ est[k])
+        assert dd < 1e-3 and aa < 0.01
+    # the break itself is bridged by the front-end relative pose
+    dd, _ = pose_error(inv_T(est[m - 1]) @ est[m], seq.keyframes[m].T_prev_c)
+    assert dd < 1e-6
+
+
+def test_keyframe_without_any_features_stays_finite():
+    rng, poses, pts, fe = _scene(n_kf=6, seed=4)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
+    empty = make_sequence(poses, np.zeros((0, 3)), CAM, rng, poses_frontend=fe).keyframes[3]
+    empty.prev_kf_id = empty.T_prev_c = None               # tracking was lost: no front-end link either
+    seq.keyframes[3] = empty
+    seq.keyframes[4].matches_prev = None                   # nothing to associate with
+    be, stats = _run(seq)
+    assert stats[3].between_added == 1 and stats[4].between_added == 1
+    est = be.keyframe_poses()
+    assert all(np.isfinite(T).all() for T in est.values())
+    # linked to the last keyframe through the front-end poses
+    dd, aa = pose_error(inv_T(est[2]) @ est[3], inv_T(fe[2]) @ fe[3])
+    assert dd < 1e-6 and aa < 1e-4
+
+
+# --- loops and the pose graph ------------------------------------------------------------------
+def _circle(n=24, radius=3.0):
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        R = Rotation.from_euler("y", -a).as_matrix()       # camera looks along the tangent
+        poses.append(make_T(R, [radius * (1 - np.cos(a)), 0.0, radius * np.sin(a)]))
+    return poses
+
+
+def _drifted(poses, rng):
+    fe = [poses[0]]
+    bias = make_T(Rotation.from_euler("y", 0.8, degrees=True).as_matrix(), [0.01, 0.0, 0.0])
+    for k in range(1, len(poses)):
+        fe.append(fe[-1] @ perturb(inv_T(poses[k - 1]) @ poses[k] @ bias, rng, 0.002, 0.05))
+    return fe
+
+
+def _chain_backend(seed=5, cfg=None):
+    rng = np.random.default_rng(seed)
+    poses = _circle()
+    fe = _drifted(poses, rng)
+    seq = make_sequence(poses, np.zeros((0, 3)), CAM, rng, poses_frontend=fe)   # odometry only
+    be, _ = _run(seq, cfg, global_opt=False)
+    return be, poses
+
+
+def test_loop_factor_pulls_a_drifted_chain_back():
+    be, poses = _chain_backend()
+    n = len(poses)
+    before = be.keyframe_poses()
+    err0 = [pose_error(poses[k], before[k])[0] for k in range(n)]
+    assert err0[-1] > 0.3                                  # odometry alone has drifted
+    be.add_loop(0, n - 1, inv_T(poses[0]) @ poses[-1])
+    be.add_loop(n // 2, n - 1, inv_T(poses[n // 2]) @ poses[-1])
+    be.optimize_global()
+    after = be.keyframe_poses()
+    err1 = [pose_error(poses[k], after[k])[0] for k in range(n)]
+    assert err1[-1] < 0.1 * err0[-1]
+    assert np.mean(err1) < 0.5 * np.mean(err0)
+    assert be.metrics()["loops"] == 2 and be.metrics()["global_optimisations"] == 1
+
+
+def test_a_gross_false_loop_is_down_weighted():
+    be, poses = _chain_backend(seed=6)
+    n = len(poses)
+    before = be.keyframe_poses()
+    wrong = inv_T(poses[0]) @ poses[n // 3] @ make_T(np.eye(3), [0.0, 0.0, 40.0])  # 40 m off
+    be.add_loop(0, n // 3, wrong)
+    be.optimize_global()
+    after = be.keyframe_poses()
+    assert max(pose_error(before[k], after[k])[0] for k in range(n)) < 0.05
+
+
+def test_global_optimisation_moves_landmarks_with_their_anchor_keyframe():
+    rng, poses, pts, fe = _scene(n_kf=8, seed=7)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
+    be, _ = _run(seq, global_opt=False)
+    ids, P = be.landmarks()
+    est = be.keyframe_poses()
+    local = {lm: transform_points(inv_T(est[be.tracks.anchor(lm)]), p)[0] for lm, p in zip(ids.tolist(), P)}
+    be.add_loop(0, 7, inv_T(poses[0]) @ poses[7] @ make_T(np.eye(3), [0.0, 0.0, 0.05]))  # a 5 cm-off loop
+    be.optimize_global()
+    est2 = be.keyframe_poses()
+    assert max(pose_error(est[k], est2[k])[0] for k in est) > 1e-3     # the loop did move poses
+    ids2, P2 = be.landmarks()
+    for lm, p in zip(ids2.tolist(), P2):
+        np.testing.assert_allclose(transform_points(inv_T(est2[be.tracks.anchor(lm)]), p)[0], local[lm], atol=1e-9)
+
+
+def test_final_full_ba_keeps_exact_solution():
+    rng, poses, pts, fe = _scene(n_kf=8, seed=8)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
+    be, _ = _run(seq, BackendConfig(final_ba=True))
+    d, a = _max_errors(poses, be.keyframe_poses())
+    assert d < 1e-3 and a < 0.01
+    assert be.metrics()["final_ba"] is True
+
+
+def test_metrics_and_api_errors():
+    rng, poses, pts, fe = _scene(n_kf=4, seed=9)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
+    be, _ = _run(seq)
+    m = be.metrics()
+    for key in ("keyframes", "landmarks", "observations", "removed_outliers", "local_ba_ms", "global_opt_ms", "loops"):
+        assert key in m
+    assert set(m["local_ba_ms"]) == {"median", "p95", "max"}
+    with pytest.raises(KeyError):
+        be.add_loop(0, 99, np.eye(4))
+    with pytest.raises(ValueError):
+        be.add_keyframe(seq.keyframes[0])
+    T = be.frame_pose(2, make_T(np.eye(3), [0.0, 0.0, 0.1]))
+    np.testing.assert_allclose(T, be.keyframe_poses()[2] @ make_T(np.eye(3), [0.0, 0.0, 0.1]))
