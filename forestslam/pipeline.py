@@ -301,7 +301,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                 backend_ba.add_keyframe(kf)
             if closer is not None:
                 t0 = time.perf_counter()
-                est = backend.keyframe_poses().get(kf.id) if backend is not None else kf.T_w_c
+                est = backend.keyframe_pose(kf.id)
                 constraints = closer.process(kf, est)
                 state.time("loop_total_ms", (time.perf_counter() - t0) * 1e3)
                 for c in constraints:

@@ -51,8 +51,8 @@ class StereoConfig(_Strict):
 
 
 class OdometryConfig(_Strict):
-    mode: Literal["keyframe", "frame_interval"] = "keyframe"
-    frame_interval: int = Field(1, ge=1)    # the original system: frame-to-frame every k frames
+    mode: Literal["keyframe", "frame_interval"] = "keyframe"   # frame_interval: frame-to-frame, each a keyframe
+    frame_interval: int = Field(1, ge=1)    # process every k-th frame (the original system: frame_interval mode, k per sequence)
     pnp_backend: Literal["opencv", "pycolmap"] = "opencv"
     pnp_confidence: float = 0.99
     pnp_iterations: int = 1000

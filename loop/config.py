@@ -29,6 +29,7 @@ class LoopConfig(BaseModel):
     vocab_max_descriptors: int = Field(20000, ge=100)  # k-means sample size
     kmeans_iterations: int = Field(12, ge=1)
     seed: int = 0
+    store_float16: bool = True                  # keep float descriptors as float16 (half the memory)
     # --- optional pose prior (a revisit within the drift radius) -------------------------------
     use_pose_prior: bool = True
     prior_top_k: int = Field(2, ge=0)           # extra candidates among keyframes inside the radius
@@ -41,9 +42,10 @@ class LoopConfig(BaseModel):
     pnp_iterations: int = 1000
     pnp_confidence: float = 0.999
     stereo_check: bool = True                   # 3D-3D check with the query's own stereo points
-    stereo_check_disp_px: float = 1.5           # |predicted - measured| disparity of an inlier
-    stereo_check_min_ratio: float = Field(0.6, ge=0.0, le=1.0)  # of the inliers with query depth
-    stereo_check_min_points: int = 15
+    stereo_check_disp_px: float = 1.0           # |predicted - measured| disparity of an inlier
+    stereo_check_min_disp_px: float = 4.0       # only inliers this close (disparity) are informative
+    stereo_check_min_ratio: float = Field(0.8, ge=0.0, le=1.0)  # of the informative inliers
+    stereo_check_min_points: int = 10           # fewer informative inliers: rejected (few_stereo)
     min_inlier_spread: float = Field(0.1, ge=0.0, le=1.0)  # inlier bounding box / image area
     # only loops between nearby viewpoints (measured T_i_j): their transforms are accurate, and a
     # revisit is a place seen again from about the same spot (None = no limit)
