@@ -311,6 +311,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                 if constraints:
                     t0 = time.perf_counter()
                     backend.optimize_global()
+                    closer.update_poses(backend.keyframe_poses())
                     state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
             # the keyframe packet is owned by the stages now; drop image-sized data
         res.disparity = None
@@ -363,6 +364,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         lm = closer.metrics()
         lm["accepted_loops"] = state.loops
         metrics["loop"] = lm
+        write_json(out / "loop_diagnostics.json", closer.diagnostics())
     gt = seq.ground_truth
     if gt is not None:
         from forestslam.evaluation import evaluate, segment_length

@@ -59,7 +59,7 @@ class OdometryConfig(_Strict):
     pnp_reprojection_px: float = 1.0
     pnp_refine: bool = True                  # LM refinement on the inliers
     min_points: int = 6
-    min_inliers: int = 15
+    min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
     kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had
     kf_min_inliers: int = 80
