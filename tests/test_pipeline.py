@@ -1,0 +1,104 @@
+"""The batch run end to end on a tiny synthetic forest: every output a user relies on is there,
+the baselines are computed side by side, and bad input fails without touching the output folder."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from forestslam.config import load_config
+from forestslam.paths import config_path
+from forestslam.pipeline import run_sequence
+from forestslam.synth import synthesize
+from forestslam.trajectory import Trajectory
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory):
+    d = tmp_path_factory.mktemp("seq")
+    res = synthesize(d, "tiny", 36, "straight", seed=2, scale=0.25, progress=False,
+                     still_s=0.3, map_spacing=0.08, map_radius=8.0)
+    return res["bag"]
+
+
+@pytest.fixture(scope="module")
+def run(tiny_bag, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
+    metrics = run_sequence(cfg, tiny_bag, out, progress=False)
+    return out, metrics
+
+
+def test_run_writes_every_output(run):
+    out, metrics = run
+    for name in ("config.yaml", "run.log", "trajectory_odometry.tum", "trajectory_ba.tum", "trajectory_slam.tum",
+                 "trajectory_optimised.tum", "map.ply", "map_odometry.ply", "slam.bag", "metrics.json",
+                 "report.html", "map_topdown.png"):
+        assert (out / name).is_file(), name
+    assert not list(out.glob(".*tmp*")), "temporary files left behind"
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert on_disk["frames"] == metrics["frames"] == 36
+    assert metrics["keyframes"] >= 2
+    assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
+
+
+def test_three_trajectories_are_evaluated_and_accurate(run):
+    out, metrics = run
+    trajs = metrics["trajectories"]
+    assert set(trajs) == {"odometry", "ba", "slam"}
+    for name, m in trajs.items():
+        # a 2.5 m straight drive: every estimate within a few centimetres of the ground truth
+        assert m["n_matched"] == 36, name
+        assert m["ate_rmse_m"] < 0.05, (name, m["ate_rmse_m"])
+    est = Trajectory.read_tum(out / "trajectory_optimised.tum")
+    assert len(est) == 36 and np.isfinite(est.poses).all()
+
+
+def test_map_is_compared_with_the_ground_truth_scan(run):
+    _, metrics = run
+    ev = metrics["map"]["eval"]
+    assert set(ev) == {"slam", "odometry"}
+    for name, m in ev.items():
+        assert m["n_map"] > 1000
+        assert m["accuracy_median"] < 0.15, (name, m["accuracy_median"])
+
+
+def test_loop_off_gives_odometry_and_ba_only(tiny_bag, tmp_path):
+    cfg = load_config(config_path("synthetic.yaml"),
+                      ["features.name=orb+bf", "loop.enabled=false", "mapping.enabled=false"])
+    metrics = run_sequence(cfg, tiny_bag, tmp_path, progress=False)
+    assert set(metrics["trajectories"]) == {"odometry", "ba"}
+    assert not (tmp_path / "trajectory_slam.tum").exists()
+    assert "loop" not in metrics
+
+
+def test_bad_input_fails_before_touching_the_output_folder(tiny_bag, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text('{"earlier": "run"}')
+    (out / "config.yaml").write_text("name: earlier\n")
+    broken = tmp_path / "broken.bag"
+    broken.write_bytes(tiny_bag.read_bytes()[:5000])
+    (tmp_path / "broken.calib.yaml").write_text(tiny_bag.with_suffix(".calib.yaml").read_text())
+    r = subprocess.run([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(broken), "--out", str(out),
+                        "--features", "orb+bf", "-q"], capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert "broken.bag" in r.stderr and "Traceback" not in r.stderr
+    assert (out / "metrics.json").read_text() == '{"earlier": "run"}'
+    assert (out / "config.yaml").read_text() == "name: earlier\n"
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "metrics.json"]
+
+
+def test_cli_names_missing_bag_and_bad_override(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(tmp_path / "nope.bag"),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and "nope.bag" in r.stderr
+    bag = tmp_path / "x.bag"
+    bag.write_bytes(b"")
+    r = subprocess.run([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(bag), "--out", str(tmp_path / "o"),
+                        "--set", "features.max_keypoints=lots"], capture_output=True, text=True)
+    assert r.returncode == 2 and "features.max_keypoints" in r.stderr
