@@ -1,0 +1,135 @@
+"""Camera pose from 3D-2D correspondences: PnP inside RANSAC, then Levenberg-Marquardt on the inliers.
+
+Two back ends with the same result packet: OpenCV's solvePnPRansac (the original system's
+settings: confidence 0.99, 1000 iterations, 1 px, iterative/LM refinement, at least 6 points)
+and pycolmap's LO-RANSAC absolute-pose estimator with its non-linear refinement.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from frontend.config import OdometryConfig
+from frontend.geometry import make_T
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PnPResult:
+    """`T_cur_ref` maps points of the reference frame (where the 3D points live) into the current camera."""
+
+    ok: bool
+    T_cur_ref: np.ndarray = field(default_factory=lambda: np.eye(4))
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    n_inliers: int = 0
+    reproj_rmse_px: float = float("nan")
+
+
+def reprojection_errors(T_cur_ref: np.ndarray, points_ref: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) pixel distances between `uv` and the projections of `points_ref`; inf behind the camera."""
+    p = points_ref @ T_cur_ref[:3, :3].T + T_cur_ref[:3, 3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
+    err = np.linalg.norm(proj - uv, axis=1)
+    err[~(z > 1e-9)] = np.inf
+    return err
+
+
+def _finish(T: np.ndarray, points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: OdometryConfig) -> PnPResult:
+    err = reprojection_errors(T, points, uv, K)
+    inl = err <= cfg.pnp_reprojection_px
+    n = int(inl.sum())
+    rmse = float(np.sqrt(np.mean(err[inl] ** 2))) if n else float("nan")
+    return PnPResult(n >= cfg.min_points, T, inl, n, rmse)
+
+
+def _refine_lm(points: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, cfg: OdometryConfig) -> np.ndarray:
+    """LM refinement on the inliers of T, re-selecting inliers once after the first refinement."""
+    for _ in range(2):
+        inl = reprojection_errors(T, points, uv, K) <= cfg.pnp_reprojection_px
+        if inl.sum() < max(cfg.min_points, 4):
+            return T
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        tvec = T[:3, 3].reshape(3, 1).copy()
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
+        rvec, tvec = cv2.solvePnPRefineLM(points[inl], uv[inl], K, None, rvec, tvec, crit)
+        T = make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    return T
+
+
+def _solve_opencv(points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: OdometryConfig) -> np.ndarray | None:
+    # SOLVEPNP_ITERATIVE: EPnP on the minimal samples, LM on the consensus set (OpenCV's scheme)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        points, uv, K, None, iterationsCount=int(cfg.pnp_iterations), reprojectionError=float(cfg.pnp_reprojection_px),
+        confidence=float(cfg.pnp_confidence), flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inliers is None or len(inliers) < cfg.min_points:
+        return None
+    return make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+
+
+def _solve_pycolmap(points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: OdometryConfig) -> np.ndarray | None:
+    import pycolmap
+
+    w = int(max(2.0 * K[0, 2] + 1.0, np.max(uv[:, 0]) + 1.0, 1.0))
+    h = int(max(2.0 * K[1, 2] + 1.0, np.max(uv[:, 1]) + 1.0, 1.0))
+    cam = pycolmap.Camera(model="PINHOLE", width=w, height=h,
+                          params=[float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])])
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = float(cfg.pnp_reprojection_px)
+    est.ransac.confidence = float(cfg.pnp_confidence)
+    est.ransac.max_num_trials = int(cfg.pnp_iterations)
+    est.ransac.min_num_trials = min(est.ransac.min_num_trials, int(cfg.pnp_iterations))
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = False
+    ref.refine_extra_params = False
+    if cfg.pnp_refine:
+        res = pycolmap.estimate_and_refine_absolute_pose(uv, points, cam, est, ref)
+    else:
+        res = pycolmap.estimate_absolute_pose(uv, points, cam, est)
+    if res is None:
+        return None
+    T = np.eye(4)
+    T[:3, :] = res["cam_from_world"].matrix()
+    return T
+
+
+def solve_pnp(points_ref: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: OdometryConfig,
+              backend: str | None = None) -> PnPResult:
+    """Pose of the current camera w.r.t. the reference frame from (N,3) points in the reference frame
+    and their (N,2) pixels in the current image.
+
+    `backend` is "opencv" or "pycolmap" (default: cfg.pnp_backend). The result is ok when at least
+    cfg.min_points correspondences agree within cfg.pnp_reprojection_px; `inliers` are judged with
+    that threshold on the final (refined) pose and `reproj_rmse_px` is their RMS error."""
+    backend = backend or cfg.pnp_backend
+    points = np.ascontiguousarray(points_ref, np.float64).reshape(-1, 3)
+    uv = np.ascontiguousarray(uv, np.float64).reshape(-1, 2)
+    K = np.asarray(K, np.float64)
+    n = points.shape[0]
+    if uv.shape[0] != n:
+        raise ValueError(f"solve_pnp: {n} points but {uv.shape[0]} pixels")
+    finite = np.all(np.isfinite(points), axis=1) & np.all(np.isfinite(uv), axis=1)
+    if finite.sum() < max(cfg.min_points, 6):
+        return PnPResult(False, np.eye(4), np.zeros(n, bool), 0, float("nan"))
+    idx = np.flatnonzero(finite)
+    P, X = points[idx], uv[idx]
+    if backend == "opencv":
+        T = _solve_opencv(P, X, K, cfg)
+        if T is not None and cfg.pnp_refine:
+            T = _refine_lm(P, X, K, T, cfg)
+    elif backend == "pycolmap":
+        T = _solve_pycolmap(P, X, K, cfg)
+    else:
+        raise ValueError(f"unknown PnP backend {backend!r} (opencv | pycolmap)")
+    if T is None or not np.all(np.isfinite(T)):
+        return PnPResult(False, np.eye(4), np.zeros(n, bool), 0, float("nan"))
+    sub = _finish(T, P, X, K, cfg)
+    inliers = np.zeros(n, bool)
+    inliers[idx] = sub.inliers
+    return PnPResult(sub.ok, T, inliers, sub.n_inliers, sub.reproj_rmse_px)

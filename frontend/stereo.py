@@ -1,0 +1,171 @@
+"""Stereo depth at the left keypoints of a rectified pair: semi-global matching (the original
+system's StereoSGBM settings) or left-right keypoint matching along rectified rows.
+
+Invalid disparities are NaN (never a small positive stand-in), depths outside
+[min_depth_m, max_depth_m] are invalid, and keypoints get a sub-pixel disparity by bilinear
+interpolation of the disparity map where its four neighbours are valid and agree.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from frontend.config import StereoConfig
+from frontend.geometry import back_project
+from frontend.types import Features, Matches, StereoCamera, StereoPoints
+
+log = logging.getLogger(__name__)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 1:
+        return image[:, :, 0]
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def local_std(grey: np.ndarray, size: int) -> np.ndarray:
+    """Standard deviation of the grey values in a size x size window around every pixel."""
+    g = grey.astype(np.float32)
+    m = cv2.boxFilter(g, -1, (size, size), borderType=cv2.BORDER_REFLECT101)
+    m2 = cv2.boxFilter(g * g, -1, (size, size), borderType=cv2.BORDER_REFLECT101)
+    return np.sqrt(np.maximum(m2 - m * m, 0.0))
+
+
+def empty_stereo(n: int) -> StereoPoints:
+    """StereoPoints for n keypoints, none with depth."""
+    return StereoPoints(np.full((n, 2), np.nan), np.full((n, 3), np.nan), np.zeros(n, bool))
+
+
+class StereoMatcher:
+    """Depth for one rectified pair with `camera`'s intrinsics and baseline."""
+
+    def __init__(self, cfg: StereoConfig, camera: StereoCamera) -> None:
+        if cfg.num_disparities <= 0 or cfg.num_disparities % 16:
+            raise ValueError(f"stereo.num_disparities must be a positive multiple of 16, got {cfg.num_disparities}")
+        if cfg.block_size < 1 or cfg.block_size % 2 == 0:
+            raise ValueError(f"stereo.block_size must be odd, got {cfg.block_size}")
+        if camera.baseline <= 0:
+            raise ValueError(f"stereo baseline must be positive (right camera to the right), got {camera.baseline}")
+        self.cfg = cfg
+        self.camera = camera
+        self.fb = camera.fx * camera.baseline            # disparity (px) = fb / depth (m)
+        self.d_min = self.fb / cfg.max_depth_m           # smallest disparity kept
+        self.d_max = self.fb / cfg.min_depth_m
+        self._sgbm = cv2.StereoSGBM_create(
+            minDisparity=cfg.min_disparity, numDisparities=cfg.num_disparities, blockSize=cfg.block_size,
+            P1=cfg.p1, P2=cfg.p2, disp12MaxDiff=cfg.disp12_max_diff, uniquenessRatio=cfg.uniqueness_ratio,
+            speckleWindowSize=cfg.speckle_window_size, speckleRange=cfg.speckle_range,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+
+    # --- dense ----------------------------------------------------------------------------
+    def compute_disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """HxW float32 disparity (pixels, left image) with NaN where invalid.
+
+        Invalid: SGBM's "no match" (<= minDisparity, which includes its speckle-filtered
+        regions), disparities whose depth falls outside the configured depth range, and
+        textureless pixels (grey standard deviation in the block below `min_texture`), where
+        SGBM only propagates its neighbours' disparities.
+        With `pad_left`, both images are padded on the left by num_disparities columns so
+        that the left border (which SGBM never matches) gets disparities too."""
+        gl, gr = _grey(left), _grey(right)
+        if gl.shape != gr.shape:
+            raise ValueError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
+        pad = self.cfg.num_disparities + self.cfg.min_disparity if self.cfg.pad_left else 0
+        if pad > 0:
+            gl = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            gr = cv2.copyMakeBorder(gr, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        raw = self._sgbm.compute(gl, gr)
+        if pad > 0:
+            raw = raw[:, pad:]
+        disp = raw.astype(np.float32) / 16.0
+        invalid = (raw <= self.cfg.min_disparity * 16) | (disp < self.d_min) | (disp > self.d_max)
+        if self.cfg.min_texture > 0:
+            invalid |= local_std(_grey(left), self.cfg.block_size) < self.cfg.min_texture
+        if pad > 0:
+            # a left-border pixel can only match inside the right image: d <= u
+            u = np.arange(disp.shape[1], dtype=np.float32)[None, :]
+            invalid |= disp > u
+        disp[invalid] = np.nan
+        return disp
+
+    def points_from_disparity(self, features: Features, disparity: np.ndarray) -> StereoPoints:
+        """Stereo points at the left keypoints from a disparity map (bilinear sub-pixel lookup).
+
+        A keypoint is valid when its four neighbouring disparities are valid, differ by at most
+        `subpixel_max_spread_px`, and the interpolated depth is inside the depth range."""
+        uv = np.asarray(features.keypoints_uv, np.float64).reshape(-1, 2)
+        n = uv.shape[0]
+        out = empty_stereo(n)
+        if n == 0:
+            return out
+        h, w = disparity.shape
+        u0 = np.floor(uv[:, 0]).astype(np.int64)
+        v0 = np.floor(uv[:, 1]).astype(np.int64)
+        inside = (u0 >= 0) & (v0 >= 0) & (u0 + 1 < w) & (v0 + 1 < h)
+        # keypoints exactly on the last row/column: use the last cell
+        edge = ~inside & (u0 >= 0) & (v0 >= 0) & (u0 < w) & (v0 < h)
+        u0 = np.where(edge, np.minimum(u0, w - 2), u0)
+        v0 = np.where(edge, np.minimum(v0, h - 2), v0)
+        inside |= edge
+        idx = np.flatnonzero(inside)
+        if idx.size == 0:
+            return out
+        a, b = u0[idx], v0[idx]
+        fu = np.clip(uv[idx, 0] - a, 0.0, 1.0)
+        fv = np.clip(uv[idx, 1] - b, 0.0, 1.0)
+        d00, d10 = disparity[b, a], disparity[b, a + 1]
+        d01, d11 = disparity[b + 1, a], disparity[b + 1, a + 1]
+        corners = np.stack([d00, d10, d01, d11], axis=1).astype(np.float64)
+        ok = np.all(np.isfinite(corners), axis=1)
+        spread = corners.max(axis=1) - corners.min(axis=1)          # NaN where a corner is invalid
+        ok &= np.nan_to_num(spread, nan=np.inf) <= self.cfg.subpixel_max_spread_px
+        d = (d00 * (1 - fu) * (1 - fv) + d10 * fu * (1 - fv) + d01 * (1 - fu) * fv + d11 * fu * fv)
+        ok &= np.isfinite(d) & (d >= self.d_min) & (d <= self.d_max) & (d > 0)
+        sel = idx[ok]
+        self._fill(out, sel, uv[sel], d[ok], uv[sel, 1])
+        return out
+
+    # --- sparse ---------------------------------------------------------------------------
+    def points_from_matches(self, feat_left: Features, feat_right: Features, matches: Matches) -> StereoPoints:
+        """Stereo points at the left keypoints from left-right keypoint matches.
+
+        A match is kept when it lies on the same rectified row (|vL - vR| <= row_tolerance_px)
+        and its disparity uL - uR is positive with a depth inside the depth range; a left
+        keypoint matched more than once keeps its most confident match."""
+        n = len(feat_left)
+        out = empty_stereo(n)
+        if len(matches) == 0 or n == 0:
+            return out
+        i0 = np.asarray(matches.idx0, np.int64)
+        i1 = np.asarray(matches.idx1, np.int64)
+        uvl = np.asarray(feat_left.keypoints_uv, np.float64)[i0]
+        uvr = np.asarray(feat_right.keypoints_uv, np.float64)[i1]
+        d = uvl[:, 0] - uvr[:, 0]
+        ok = (np.abs(uvl[:, 1] - uvr[:, 1]) <= self.cfg.row_tolerance_px) & (d > 0)
+        ok &= (d >= self.d_min) & (d <= self.d_max)
+        if not np.any(ok):
+            return out
+        conf = np.asarray(matches.confidence, np.float64)
+        order = np.flatnonzero(ok)
+        order = order[np.argsort(-conf[order], kind="stable")]
+        _, first = np.unique(i0[order], return_index=True)
+        keep = order[first]
+        # the row of a rectified correspondence: the mean of both measurements
+        v = 0.5 * (uvl[keep, 1] + uvr[keep, 1])
+        self._fill(out, i0[keep], uvl[keep], d[keep], v, uv_right=uvr[keep])
+        return out
+
+    def _fill(self, out: StereoPoints, sel: np.ndarray, uv_left: np.ndarray, d: np.ndarray, v: np.ndarray,
+              uv_right: np.ndarray | None = None) -> None:
+        if sel.size == 0:
+            return
+        z = self.fb / d
+        uv = np.stack([uv_left[:, 0], v], axis=1)
+        out.points_c[sel] = back_project(self.camera.K, uv, z)
+        out.uv_right[sel] = uv_right if uv_right is not None else np.stack([uv_left[:, 0] - d, v], axis=1)
+        out.valid[sel] = True

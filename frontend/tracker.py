@@ -1,0 +1,360 @@
+"""Stereo visual odometry (Tracking, in ORB-SLAM's words): each rectified pair becomes a pose,
+and some pairs become keyframes.
+
+Per frame: left features (and right ones for keypoint stereo) are extracted once, stereo depth
+gives 3D points at the left keypoints, the current left features are matched to the reference
+frame's, and PnP-RANSAC on the reference's 3D points gives the relative pose.
+
+Two modes:
+- "keyframe" (default): every frame is tracked against the last keyframe; a new keyframe is made
+  (from the current frame) when the tracked share of the keyframe's points falls, the inliers
+  get few, the image parallax, translation or rotation since the keyframe grows, or too much
+  time has passed.
+- "frame_interval" (the original system): every processed frame is tracked against the
+  previous processed one and is a keyframe of the chain.
+In both modes only every `frame_interval`-th frame is processed (1: all); the others are skipped
+(`track` returns None, no features are extracted).
+
+A frame with too few inliers or an implausible jump against the keyframe is never chained
+blindly: it is re-tried against the previous frame (when that is newer than the keyframe and
+was tracked; success is counted as 'recovered' and renews the keyframe); failing that it is
+counted as a failure (few inliers / jump) and bridged by the constant-velocity motion model
+for at most `max_bridged_frames` frames, after which the keyframe is renewed from the current
+frame at the motion-model pose ('lost', counted as a reinitialisation).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
+from frontend.degrade import apply_degradation
+from frontend.geometry import inv_T, make_T, rotation_angle_deg
+from frontend.pnp import reprojection_errors, solve_pnp
+from frontend.stereo import StereoMatcher
+from frontend.types import Features, FrameResult, Keyframe, Matches, StereoCamera, StereoFrame, StereoPoints
+
+log = logging.getLogger(__name__)
+
+# tracker.stats: frames processed / skipped by the stride, keyframes made, frames that could not
+# initialise (too few stereo points), failures by kind (not recovered), recoveries against the
+# previous frame, frames bridged by the motion model, frames declared lost (the keyframe is renewed
+# from them when they have enough stereo points), and (mono) frames taken as standing still
+STAT_KEYS = ("frames", "skipped", "keyframes", "not_initialised", "failures_few_inliers", "failures_jump",
+             "recovered", "bridged", "reinitialisations", "stationary")
+
+
+def thumbnail(image: np.ndarray, factor: int = 4) -> np.ndarray:
+    """Grey uint8 image downscaled by `factor` (area averaging)."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    h, w = grey.shape[:2]
+    return cv2.resize(grey, (max(1, w // factor), max(1, h // factor)), interpolation=cv2.INTER_AREA)
+
+
+def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
+    """The relative motion T repeated `factor` times (rotation vector and translation scaled)."""
+    rv = Rotation.from_matrix(T[:3, :3]).as_rotvec() * factor
+    return make_T(Rotation.from_rotvec(rv).as_matrix(), T[:3, 3] * factor)
+
+
+class FrameSkipper:
+    """Shared by the stereo and monocular trackers: `stats` and the `frame_interval` stride (only
+    every k-th frame given to `track` is processed; the others are counted as skipped)."""
+
+    def __init__(self, frame_interval: int) -> None:
+        self.frame_interval = int(frame_interval)
+        self.stats: dict[str, int] = {k: 0 for k in STAT_KEYS}
+        self._calls = 0
+
+    def _admit(self) -> bool:
+        """True when this call's frame is processed (and counted in stats['frames'])."""
+        call = self._calls
+        self._calls += 1
+        if call % self.frame_interval != 0:
+            self.stats["skipped"] += 1
+            return False
+        self.stats["frames"] += 1
+        return True
+
+
+@dataclass
+class _Frame:
+    """What the tracker keeps of a processed frame (no images but the thumbnail)."""
+
+    index: int
+    stamp: float
+    features: Features
+    stereo: StereoPoints
+    thumbnail: np.ndarray
+    T_w_c: np.ndarray = field(default_factory=lambda: np.eye(4))
+    ok: bool = True
+
+
+@dataclass
+class _Attempt:
+    ok: bool
+    reason: str                   # "" | "few_inliers" | "jump"
+    T_ref_c: np.ndarray
+    n_matches: int
+    n_inliers: int
+    inlier_matches: Matches       # idx0 in the reference's features, idx1 in the current's
+    candidate_matches: Matches    # all matches whose reference keypoint has depth
+    parallax_px: float = 0.0      # median image displacement of the inliers
+
+
+class Tracker(FrameSkipper):
+    """Stereo odometry over rectified StereoFrames (see the module docstring).
+
+    `stats` counts frames, keyframes and every failure kind; `track` returns a FrameResult for
+    every processed frame and None for frames skipped by the `frame_interval` stride."""
+
+    def __init__(self, features_frontend, camera: StereoCamera, stereo_cfg: StereoConfig, odo_cfg: OdometryConfig,
+                 degradation: DegradationConfig | None = None, T_w_c0: np.ndarray | None = None) -> None:
+        super().__init__(odo_cfg.frame_interval)
+        self.fe = features_frontend
+        self.camera = camera
+        self.K = camera.K
+        self.stereo_cfg = stereo_cfg
+        self.cfg = odo_cfg
+        self.degradation = degradation
+        self.stereo = StereoMatcher(stereo_cfg, camera)
+        self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
+        self._kf: Keyframe | None = None
+        self._kf_best_inliers = 0
+        self._last: _Frame | None = None
+        self._velocity: tuple[np.ndarray, float] | None = None    # (T_prev_cur, dt) of the last tracked step
+        self._n_bridged = 0
+        self._next_kf_id = 0
+
+    # --- public ---------------------------------------------------------------------------
+    @property
+    def keyframe(self) -> Keyframe | None:
+        """The current reference keyframe."""
+        return self._kf
+
+    def track(self, frame: StereoFrame) -> FrameResult | None:
+        if not frame.rectified:
+            raise ValueError(f"frame {frame.index}: the tracker needs rectified frames (calibration.rectify)")
+        if not self._admit():
+            return None
+        timings: dict[str, float] = {}
+        t_all = time.perf_counter()
+        frame = apply_degradation(frame, self.degradation)
+        cur, disparity = self._measure(frame, timings)
+        if self._kf is None:
+            res = self._initialise(cur, disparity)
+        else:
+            res = self._track_frame(cur, disparity, timings)
+        timings["total"] = (time.perf_counter() - t_all) * 1e3
+        res.timings_ms = timings
+        return res
+
+    # --- per-frame measurements -----------------------------------------------------------
+    def _measure(self, frame: StereoFrame, timings: dict[str, float]) -> tuple[_Frame, np.ndarray | None]:
+        t0 = time.perf_counter()
+        keypoint_stereo = self.stereo_cfg.method == "keypoints"
+        if keypoint_stereo:
+            fl, fr = self.fe.extract_pair(frame.left, frame.right)
+        else:
+            fl, fr = self.fe.extract(frame.left), None
+        timings["extract"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        disparity = None
+        if keypoint_stereo:
+            lr = self.fe.match(fl, fr) if len(fl) and len(fr) else Matches.empty()
+            stereo = self.stereo.points_from_matches(fl, fr, lr)
+        else:
+            disparity = self.stereo.compute_disparity(frame.left, frame.right)
+            stereo = self.stereo.points_from_disparity(fl, disparity)
+        timings["depth"] = (time.perf_counter() - t0) * 1e3
+        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(frame.left)), disparity
+
+    # --- states -----------------------------------------------------------------------------
+    def _initialise(self, cur: _Frame, disparity: np.ndarray | None) -> FrameResult:
+        n_valid = int(cur.stereo.valid.sum())
+        cur.T_w_c = self.T_w_c0.copy()
+        if n_valid < self.cfg.min_inliers:
+            self.stats["not_initialised"] += 1
+            log.warning("frame %d: only %d stereo points, waiting for a better frame to initialise", cur.index, n_valid)
+            self._last = None
+            return FrameResult(cur.index, cur.stamp, cur.T_w_c.copy(), False, "lost", disparity=disparity)
+        kf = self._make_keyframe(cur, None, None, None)
+        self._last = cur
+        log.info("frame %d: initialised with %d stereo points (keyframe %d)", cur.index, n_valid, kf.id)
+        return FrameResult(cur.index, cur.stamp, cur.T_w_c.copy(), True, "init", ref_kf_id=kf.id, T_kf_c=np.eye(4),
+                           keyframe=kf, disparity=disparity)
+
+    def _track_frame(self, cur: _Frame, disparity: np.ndarray | None, timings: dict[str, float]) -> FrameResult:
+        kf = self._kf
+        att = self._attempt(kf.features, kf.stereo, kf.T_w_c, cur, timings)
+        if att.ok:
+            T_w_c = kf.T_w_c @ att.T_ref_c
+            kf_matches, T_kf_c = att.inlier_matches, att.T_ref_c
+        else:
+            log.warning("frame %d: tracking against keyframe %d failed (%s: %d matches, %d inliers)",
+                        cur.index, kf.id, att.reason, att.n_matches, att.n_inliers)
+            rec = self._recover(cur, att, timings)
+            if rec is None:
+                self.stats["failures_" + att.reason] += 1
+                return self._bridge_or_reinitialise(cur, disparity, att)
+            T_w_c, T_kf_c, kf_matches = rec
+        cur.T_w_c = T_w_c
+        cur.ok = True
+        self._update_velocity(T_w_c, cur.stamp)
+        self._n_bridged = 0
+        self._kf_best_inliers = max(self._kf_best_inliers, len(kf_matches))
+        new_kf = self._wants_keyframe(cur, T_kf_c, len(kf_matches), att.parallax_px) or not att.ok
+        self._last = cur
+        if new_kf:
+            k = self._make_keyframe(cur, kf, kf_matches, T_kf_c)
+            return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
+                               ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
+        return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
+                           ref_kf_id=kf.id, T_kf_c=T_kf_c.copy(), disparity=disparity)
+
+    def _recover(self, cur: _Frame, att: _Attempt, timings: dict[str, float]
+                 ) -> tuple[np.ndarray, np.ndarray, Matches] | None:
+        """Track against the previous frame when it is newer than the keyframe and was tracked.
+
+        On success the current frame will become a keyframe; its matches to the old keyframe are
+        those of the failed attempt that agree with the recovered pose."""
+        last, kf = self._last, self._kf
+        if last is None or not last.ok or last.index == kf.frame_index:
+            return None
+        a2 = self._attempt(last.features, last.stereo, last.T_w_c, cur, timings)
+        if not a2.ok:
+            log.warning("frame %d: tracking against the previous frame %d failed too (%s, %d inliers)",
+                        cur.index, last.index, a2.reason, a2.n_inliers)
+            return None
+        T_w_c = last.T_w_c @ a2.T_ref_c
+        T_kf_c = inv_T(kf.T_w_c) @ T_w_c
+        m = att.candidate_matches
+        keep = Matches.empty()
+        if len(m):
+            pts = kf.stereo.points_c[m.idx0]
+            err = reprojection_errors(inv_T(T_kf_c), np.nan_to_num(pts, nan=0.0), cur.features.keypoints_uv[m.idx1], self.K)
+            good = kf.stereo.valid[m.idx0] & (err <= self.cfg.pnp_reprojection_px)
+            keep = m.select(good)
+        self.stats["recovered"] += 1
+        log.info("frame %d: recovered against the previous frame %d (%d inliers); renewing the keyframe",
+                 cur.index, last.index, a2.n_inliers)
+        return T_w_c, T_kf_c, keep
+
+    def _bridge_or_reinitialise(self, cur: _Frame, disparity: np.ndarray | None, att: _Attempt) -> FrameResult:
+        kf = self._kf
+        T_w_c = self._predict(cur.stamp)
+        cur.T_w_c = T_w_c
+        cur.ok = False
+        if self._n_bridged < self.cfg.max_bridged_frames:
+            self._n_bridged += 1
+            self.stats["bridged"] += 1
+            log.warning("frame %d: bridged by the motion model (%d/%d)", cur.index, self._n_bridged,
+                        self.cfg.max_bridged_frames)
+            self._last = cur
+            return FrameResult(cur.index, cur.stamp, T_w_c.copy(), False, "bridged", att.n_matches, att.n_inliers,
+                               ref_kf_id=kf.id, T_kf_c=inv_T(kf.T_w_c) @ T_w_c, disparity=disparity)
+        # lost: renew the keyframe from this frame at the motion-model pose
+        self.stats["reinitialisations"] += 1
+        self._last = cur
+        if int(cur.stereo.valid.sum()) < self.cfg.min_inliers:
+            log.warning("frame %d: lost, and too few stereo points (%d) to renew the keyframe", cur.index,
+                        int(cur.stereo.valid.sum()))
+            return FrameResult(cur.index, cur.stamp, T_w_c.copy(), False, "lost", att.n_matches, att.n_inliers,
+                               ref_kf_id=kf.id, T_kf_c=inv_T(kf.T_w_c) @ T_w_c, disparity=disparity)
+        self._n_bridged = 0
+        k = self._make_keyframe(cur, kf, Matches.empty(), inv_T(kf.T_w_c) @ T_w_c)
+        log.warning("frame %d: lost after %d bridged frames; keyframe renewed (keyframe %d at the motion-model pose)",
+                    cur.index, self.cfg.max_bridged_frames, k.id)
+        return FrameResult(cur.index, cur.stamp, T_w_c.copy(), False, "lost", att.n_matches, att.n_inliers,
+                           ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
+
+    # --- pieces -----------------------------------------------------------------------------
+    def _attempt(self, ref_features: Features, ref_stereo: StereoPoints, T_w_ref: np.ndarray, cur: _Frame,
+                 timings: dict[str, float]) -> _Attempt:
+        """Match the reference's features to the current ones and solve PnP on the reference's 3D points."""
+        t0 = time.perf_counter()
+        if len(ref_features) and len(cur.features):
+            m = self.fe.match(ref_features, cur.features)
+        else:
+            m = Matches.empty()
+        timings["match"] = timings.get("match", 0.0) + (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        m3 = m.select(ref_stereo.valid[m.idx0]) if len(m) else m
+        pnp = solve_pnp(ref_stereo.points_c[m3.idx0], cur.features.keypoints_uv[m3.idx1], self.K, self.cfg)
+        timings["pnp"] = timings.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
+        inl = m3.select(pnp.inliers) if len(m3) else m3
+        T_ref_c = inv_T(pnp.T_cur_ref)
+        att = _Attempt(False, "few_inliers", T_ref_c, len(m), pnp.n_inliers, inl, m3)
+        if len(inl):
+            d = ref_features.keypoints_uv[inl.idx0] - cur.features.keypoints_uv[inl.idx1]
+            att.parallax_px = float(np.median(np.linalg.norm(d, axis=1)))
+        if not pnp.ok or pnp.n_inliers < self.cfg.min_inliers:
+            return att
+        # implausible jump: compare with the previous processed frame's pose (tracked or bridged)
+        if self._last is not None:
+            dt = cur.stamp - self._last.stamp
+            T_last_c = inv_T(self._last.T_w_c) @ T_w_ref @ T_ref_c
+            dist = float(np.linalg.norm(T_last_c[:3, 3]))
+            ang = rotation_angle_deg(T_last_c[:3, :3])
+            if dt > 0 and (dist / dt > self.cfg.max_speed_mps or ang / dt > self.cfg.max_angular_speed_dps):
+                log.debug("frame %d: jump of %.2f m / %.1f deg in %.3f s", cur.index, dist, ang, dt)
+                att.reason = "jump"
+                return att
+        att.ok = True
+        att.reason = ""
+        return att
+
+    def _wants_keyframe(self, cur: _Frame, T_kf_c: np.ndarray, n_inliers: int, parallax_px: float) -> bool:
+        c = self.cfg
+        if c.mode == "frame_interval":
+            return True
+        kf = self._kf
+        ratio = n_inliers / max(1, self._kf_best_inliers)
+        reasons = []
+        if ratio < c.kf_min_tracked_ratio:
+            reasons.append(f"tracked ratio {ratio:.2f}")
+        if n_inliers < c.kf_min_inliers:
+            reasons.append(f"{n_inliers} inliers")
+        if parallax_px > c.kf_max_parallax * self.camera.width:
+            reasons.append(f"parallax {parallax_px:.1f} px")
+        if np.linalg.norm(T_kf_c[:3, 3]) > c.kf_max_translation_m:
+            reasons.append("translation")
+        if rotation_angle_deg(T_kf_c[:3, :3]) > c.kf_max_rotation_deg:
+            reasons.append("rotation")
+        if cur.stamp - kf.stamp > c.kf_max_interval_s:
+            reasons.append("time")
+        if reasons:
+            log.debug("frame %d: new keyframe (%s)", cur.index, ", ".join(reasons))
+        return bool(reasons)
+
+    def _make_keyframe(self, cur: _Frame, prev: Keyframe | None, matches_prev: Matches | None,
+                       T_prev_c: np.ndarray | None) -> Keyframe:
+        kf = Keyframe(self._next_kf_id, cur.index, cur.stamp, cur.T_w_c.copy(), cur.features, cur.stereo,
+                      prev_kf_id=None if prev is None else prev.id, matches_prev=matches_prev,
+                      T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail)
+        self._next_kf_id += 1
+        self.stats["keyframes"] += 1
+        self._kf = kf
+        self._kf_best_inliers = 0
+        return kf
+
+    def _update_velocity(self, T_w_c: np.ndarray, stamp: float) -> None:
+        if self._last is not None and self._last.ok:
+            self._velocity = (inv_T(self._last.T_w_c) @ T_w_c, stamp - self._last.stamp)
+
+    def _predict(self, stamp: float) -> np.ndarray:
+        """Constant-velocity prediction from the last processed frame."""
+        last = self._last
+        if last is None:
+            return self._kf.T_w_c.copy()
+        if self._velocity is None:
+            return last.T_w_c.copy()
+        T_rel, dt = self._velocity
+        factor = (stamp - last.stamp) / dt if dt > 0 else 1.0
+        return last.T_w_c @ scale_motion(T_rel, float(np.clip(factor, 0.0, 10.0)))

@@ -1,0 +1,192 @@
+"""Stereo depth: SGBM on a ray-cast pair matches the exact depth, invalid disparities are NaN,
+sub-pixel lookup at keypoints, and keypoint stereo along rectified rows."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from planar_scene import Plane, PlanarScene, forest_like_scene, noise_texture, small_camera  # noqa: E402
+
+from frontend.config import FeaturesConfig, StereoConfig
+from frontend.geometry import project
+from frontend.stereo import StereoMatcher
+from frontend.types import Features, Matches, StereoCamera
+
+CAM = small_camera()          # 320x200, f 240, baseline 0.25 m
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    frame, depth = forest_like_scene(0).render_stereo(CAM, np.eye(4))
+    return frame, depth
+
+
+def _smooth_mask(depth: np.ndarray, radius: int = 3) -> np.ndarray:
+    """Pixels whose neighbourhood has no depth edge (SGBM's block cannot be right at occlusions)."""
+    gt = (CAM.fx * CAM.baseline / depth).astype(np.float32)
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return (cv2.dilate(gt, k) - cv2.erode(gt, k)) < 0.5
+
+
+def _feat(uv) -> Features:
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    n = len(uv)
+    return Features(uv, np.zeros((n, 1), np.float32), np.ones(n, np.float32), (CAM.width, CAM.height))
+
+
+def test_sgbm_depth_matches_ray_cast_depth(rendered):
+    """Median disparity error 0.05 px (about 0.3 % in depth) on this scene; 90 % of smooth pixels valid."""
+    frame, depth = rendered
+    sm = StereoMatcher(StereoConfig(), CAM)
+    disp = sm.compute_disparity(frame.left, frame.right)
+    assert disp.dtype == np.float32 and disp.shape == depth.shape
+    smooth = _smooth_mask(depth)
+    valid = np.isfinite(disp) & smooth
+    assert valid.sum() / smooth.sum() > 0.85
+    gt_disp = CAM.fx * CAM.baseline / depth
+    err = np.abs(disp - gt_disp)[valid]
+    assert np.median(err) < 0.1
+    assert np.mean(err > 1.0) < 0.02
+    z = CAM.fx * CAM.baseline / disp[valid]
+    assert np.median(np.abs(z - depth[valid]) / depth[valid]) < 0.01
+
+
+def test_invalid_disparities_are_nan_never_small_values():
+    """A textureless board cannot be matched: NaN there (SGBM itself would propagate its
+    neighbours' disparities; the original wrote 0.1 into invalid pixels), nothing <= 0 anywhere."""
+    rng = np.random.default_rng(1)
+    ex, ey, _ = np.eye(3)
+    flat = np.full((64, 64), 90.0, np.float32)
+    scene = PlanarScene([Plane(np.array([0.0, 0.0, 8.0]), ex, ey, noise_texture(rng), 8.0 / CAM.fx),
+                         Plane(np.array([0.3, 0.0, 5.0]), ex, ey, flat, 0.05, half_extent=(1.0, 0.8))])
+    frame, depth = scene.render_stereo(CAM, np.eye(4))
+    disp = StereoMatcher(StereoConfig(), CAM).compute_disparity(frame.left, frame.right)
+    flat_px = np.abs(depth - 5.0) < 1e-6
+    inner = cv2.erode(flat_px.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    assert inner.sum() > 500
+    assert np.isnan(disp[inner]).mean() > 0.95
+    assert not np.any(disp[np.isfinite(disp)] <= 0.0)
+
+
+def test_depth_range_limits_invalidate_far_and_near(rendered):
+    frame, depth = rendered
+    sm = StereoMatcher(StereoConfig(max_depth_m=20.0), CAM)
+    disp = sm.compute_disparity(frame.left, frame.right)
+    far = (depth > 25.0) & _smooth_mask(depth)          # the 30 m backdrop
+    assert far.sum() > 1000 and np.isnan(disp[far]).mean() > 0.95
+    z = CAM.fx * CAM.baseline / disp[np.isfinite(disp)]
+    assert z.max() <= 20.0 + 1e-6
+    near = StereoMatcher(StereoConfig(min_depth_m=6.0), CAM).compute_disparity(frame.left, frame.right)
+    assert (CAM.fx * CAM.baseline / near[np.isfinite(near)]).min() >= 6.0 - 1e-6
+
+
+def test_left_padding_gives_the_left_border_disparities(rendered):
+    frame, depth = rendered
+    border = np.zeros(depth.shape, bool)
+    border[:, :96] = True
+    border &= _smooth_mask(depth)
+    plain = StereoMatcher(StereoConfig(pad_left=False), CAM).compute_disparity(frame.left, frame.right)
+    padded = StereoMatcher(StereoConfig(pad_left=True), CAM).compute_disparity(frame.left, frame.right)
+    assert np.isnan(plain[:, :96]).all()                 # SGBM never matches its first numDisparities columns
+    ok = np.isfinite(padded) & border
+    assert ok.sum() / border.sum() > 0.8
+    gt_disp = CAM.fx * CAM.baseline / depth
+    assert np.median(np.abs(padded - gt_disp)[ok]) < 0.1
+
+
+def test_subpixel_disparity_at_keypoints_is_bilinear():
+    """On a linear disparity map bilinear lookup is exact; points back-project with z = fx*b/d."""
+    h, w = CAM.height, CAM.width
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    disp = (10.0 + 0.01 * u + 0.02 * v).astype(np.float32)
+    sm = StereoMatcher(StereoConfig(), CAM)
+    uv = np.array([[100.25, 50.5], [10.75, 150.125], [300.5, 20.875]])
+    sp = sm.points_from_disparity(_feat(uv), disp)
+    d = 10.0 + 0.01 * uv[:, 0] + 0.02 * uv[:, 1]
+    assert sp.valid.all()
+    np.testing.assert_allclose(sp.uv_right, np.stack([uv[:, 0] - d, uv[:, 1]], axis=1), atol=1e-4)
+    np.testing.assert_allclose(sp.points_c[:, 2], CAM.fx * CAM.baseline / d, rtol=1e-5)
+    np.testing.assert_allclose(project(CAM.K, sp.points_c), uv, atol=1e-6)
+
+
+def test_subpixel_lookup_rejects_invalid_or_disagreeing_neighbours():
+    disp = np.full((CAM.height, CAM.width), 12.0, np.float32)
+    disp[40, 101] = np.nan                       # a NaN neighbour of (100.5, 40.5)
+    disp[80:, 200:] = 20.0                       # a disparity step: (199.5, 79.5) straddles it
+    sm = StereoMatcher(StereoConfig(), CAM)
+    uv = [[100.5, 40.5], [199.5, 79.5], [50.5, 50.5], [-1.0, 10.0], [10.0, 250.0], [319.0, 199.0]]
+    sp = sm.points_from_disparity(_feat(uv), disp)
+    assert sp.valid.tolist() == [False, False, True, False, False, True]
+    assert np.isnan(sp.points_c[~sp.valid]).all() and np.isnan(sp.uv_right[~sp.valid]).all()
+
+
+def test_keypoint_stereo_keeps_row_consistent_positive_disparities():
+    sm = StereoMatcher(StereoConfig(row_tolerance_px=2.0, max_depth_m=40.0), CAM)
+    fb = CAM.fx * CAM.baseline
+    left = _feat([[100.0, 50.0], [150.0, 60.0], [200.0, 70.0], [250.0, 80.0], [120.0, 90.0], [60.0, 100.0]])
+    right = _feat([[100.0 - fb / 5.0, 50.0],     # depth 5 m
+                   [150.0 - 6.0, 63.5],          # 3.5 px off the row
+                   [200.0 + 2.0, 70.0],          # negative disparity
+                   [250.0 - fb / 60.0, 80.0],    # 60 m: beyond max depth
+                   [120.0 - 10.0, 90.0],         # wrong, lower confidence than the next
+                   [120.0 - fb / 8.0, 91.0]])    # 8 m, 1 px off the row
+    m = Matches(np.array([0, 1, 2, 3, 4, 4]), np.array([0, 1, 2, 3, 4, 5]),
+                np.array([0.9, 0.9, 0.9, 0.9, 0.2, 0.8], np.float32))
+    sp = sm.points_from_matches(left, right, m)
+    assert sp.valid.tolist() == [True, False, False, False, True, False]
+    assert sp.points_c[0, 2] == pytest.approx(5.0)
+    assert sp.points_c[4, 2] == pytest.approx(8.0)
+    np.testing.assert_allclose(sp.uv_right[4], [120.0 - fb / 8.0, 91.0])
+
+
+def test_keypoint_stereo_on_a_rendered_pair(rendered):
+    """ORB left-right matches along rows give depth within a few percent of the ray-cast depth."""
+    from frontend.features import create_frontend
+
+    frame, depth = rendered
+    fe = create_frontend(FeaturesConfig(name="orb+bf", max_keypoints=600))
+    fl, fr = fe.extract_pair(frame.left, frame.right)
+    sp = StereoMatcher(StereoConfig(method="keypoints"), CAM).points_from_matches(fl, fr, fe.match(fl, fr))
+    assert sp.valid.mean() > 0.3
+    uv = np.rint(fl.keypoints_uv[sp.valid]).astype(int)
+    z_gt = depth[uv[:, 1], uv[:, 0]]
+    rel = np.abs(sp.points_c[sp.valid, 2] - z_gt) / z_gt
+    assert np.median(rel) < 0.05
+
+
+def test_matcher_rejects_bad_settings():
+    with pytest.raises(ValueError, match="multiple of 16"):
+        StereoMatcher(StereoConfig(num_disparities=50), CAM)
+    with pytest.raises(ValueError, match="baseline"):
+        StereoMatcher(StereoConfig(), StereoCamera(240.0, 240.0, 159.5, 99.5, -0.25, 320, 200))
+
+
+def test_sgbm_on_the_synthetic_forest_matches_ray_cast_depth():
+    """The forest renderer with an ideal (distortion-free, already rectified) 240x150 rig: median
+    disparity error about 0.2 px (2-4 % in depth, mostly far trees), > 85 % of surface pixels valid."""
+    from forestslam.calibration import PinholeCamera, StereoCalibration
+    from forestslam.synth.world import ForestWorld, default_calibration
+
+    K = np.array([[160.0, 0.0, 119.5], [0.0, 160.0, 74.5], [0.0, 0.0, 1.0]])
+    T_left_right = np.eye(4)
+    T_left_right[0, 3] = 0.25
+    calib = StereoCalibration(PinholeCamera(K, np.zeros(4), 240, 150), PinholeCamera(K.copy(), np.zeros(4), 240, 150),
+                              T_left_right, default_calibration(0.25).T_body_cam.copy())
+    world = ForestWorld(30, "loop", seed=0, scale=0.25, calibration=calib)
+    cam = StereoCamera(160.0, 160.0, 119.5, 74.5, 0.25, 240, 150)
+    left, right = world.render(29)
+    z = world.depth(29)
+    disp = StereoMatcher(StereoConfig(), cam).compute_disparity(left, right)
+    surface = np.isfinite(z)
+    ok = np.isfinite(disp) & surface
+    assert ok.sum() / surface.sum() > 0.85
+    err = np.abs(disp - cam.fx * cam.baseline / z)[ok]
+    assert np.median(err) < 0.3 and np.mean(err > 1.0) < 0.08
+    rel = np.abs(cam.fx * cam.baseline / disp[ok] - z[ok]) / z[ok]
+    assert np.median(rel) < 0.05

@@ -1,0 +1,284 @@
+"""Stereo and monocular odometry on a ray-cast sequence of textured planes with a known motion."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from planar_scene import forest_like_scene, small_camera, trajectory  # noqa: E402
+
+from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
+from frontend.geometry import inv_T, pose_error
+from frontend.mono import MonoTracker
+from frontend.tracker import Tracker
+from frontend.types import StereoFrame
+
+CAM = small_camera()
+N = 16
+DT = 0.1                      # 10 Hz; the camera moves 0.15 m per frame (1.5 m/s)
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    scene = forest_like_scene(0)
+    poses = trajectory(N)
+    frames = [scene.render_stereo(CAM, T, i, i * DT)[0] for i, T in enumerate(poses)]
+    gt = [inv_T(poses[0]) @ T for T in poses]          # the tracker's world is the first camera
+    return frames, gt
+
+
+class CountingFrontend:
+    """The orb+bf front end, counting how often each frame's features are extracted."""
+
+    def __init__(self, max_keypoints: int = 800):
+        from frontend.features import create_frontend
+
+        self.fe = create_frontend(FeaturesConfig(name="orb+bf", max_keypoints=max_keypoints))
+        self.descriptor_kind = self.fe.descriptor_kind
+        self.n_extract = 0
+        self.n_pair = 0
+
+    def extract(self, image):
+        self.n_extract += 1
+        return self.fe.extract(image)
+
+    def extract_pair(self, left, right):
+        self.n_pair += 1
+        return self.fe.extract_pair(left, right)
+
+    def match(self, f0, f1):
+        return self.fe.match(f0, f1)
+
+
+def _black(frame: StereoFrame) -> StereoFrame:
+    return StereoFrame(frame.index, frame.stamp, np.zeros_like(frame.left), np.zeros_like(frame.right), True)
+
+
+def _run(tracker, frames):
+    return [tracker.track(f) for f in frames]
+
+
+def test_keyframe_tracking_recovers_the_motion(sequence):
+    frames, gt = sequence
+    fe = CountingFrontend()
+    tr = Tracker(fe, CAM, StereoConfig(), OdometryConfig())
+    results = _run(tr, frames)
+    assert [r.status for r in results] == ["init"] + ["ok"] * (N - 1)
+    dt, dr = pose_error(gt[-1], results[-1].T_w_c)
+    path = sum(np.linalg.norm(gt[i + 1][:3, 3] - gt[i][:3, 3]) for i in range(N - 1))
+    assert dt < 0.02 * path and dr < 0.5                # 2.3 m travelled
+    assert max(pose_error(g, r.T_w_c)[0] for g, r in zip(gt, results)) < 0.06
+    assert fe.n_extract == N and fe.n_pair == 0         # one extraction per frame, never again
+    s = tr.stats
+    assert s["frames"] == N and s["failures_few_inliers"] == s["failures_jump"] == s["bridged"] == 0
+    kfs = [r.keyframe for r in results if r.keyframe is not None]
+    assert 2 <= len(kfs) < N and s["keyframes"] == len(kfs)
+    assert [k.id for k in kfs] == list(range(len(kfs)))
+
+
+def test_frame_results_and_keyframes_are_consistent(sequence):
+    frames, _ = sequence
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig())
+    results = _run(tr, frames)
+    kf_pose = {}
+    prev = None
+    for r in results:
+        assert r.disparity is not None and r.disparity.shape == (CAM.height, CAM.width)
+        assert {"extract", "depth", "total"} <= set(r.timings_ms)
+        if r.keyframe is not None:
+            k = r.keyframe
+            kf_pose[k.id] = k.T_w_c
+            assert r.ref_kf_id == k.id and np.allclose(r.T_kf_c, np.eye(4))
+            assert k.frame_index == r.index and np.allclose(k.T_w_c, r.T_w_c)
+            assert k.thumbnail.shape == (CAM.height // 4, CAM.width // 4) and k.thumbnail.dtype == np.uint8
+            assert len(k.stereo.valid) == len(k.features) and k.stereo.valid.sum() > 100
+            if prev is not None:
+                assert k.prev_kf_id == prev.id
+                m = k.matches_prev
+                assert len(m) >= OdometryConfig().min_inliers
+                assert m.idx0.max() < len(prev.features) and m.idx1.max() < len(k.features)
+                assert prev.stereo.valid[m.idx0].all()          # tracked on the previous keyframe's 3D points
+                np.testing.assert_allclose(prev.T_w_c @ k.T_prev_c, k.T_w_c, atol=1e-9)
+            else:
+                assert k.prev_kf_id is None
+            prev = k
+        else:
+            assert {"match", "pnp"} <= set(r.timings_ms)
+        np.testing.assert_allclose(kf_pose[r.ref_kf_id] @ r.T_kf_c, r.T_w_c, atol=1e-9)
+
+
+def test_a_black_frame_is_flagged_and_bridged_not_chained(sequence):
+    frames, gt = sequence
+    frames = list(frames)
+    frames[8] = _black(frames[8])
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig())
+    results = _run(tr, frames)
+    r = results[8]
+    assert r.status == "bridged" and not r.ok
+    assert tr.stats["failures_few_inliers"] == 1 and tr.stats["bridged"] == 1
+    assert tr.stats["reinitialisations"] == 0
+    # constant velocity: the bridged pose is near the truth (the motion is smooth), not a jump
+    assert pose_error(gt[8], r.T_w_c)[0] < 0.05
+    assert all(x.status == "ok" for x in results[9:])
+    assert pose_error(gt[-1], results[-1].T_w_c)[0] < 0.06
+
+
+def test_long_outage_renews_the_keyframe_at_the_motion_model_pose(sequence):
+    frames, gt = sequence
+    frames = list(frames)
+    for i in (6, 7, 8):
+        frames[i] = _black(frames[i])
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(max_bridged_frames=1))
+    results = _run(tr, frames)
+    assert [r.status for r in results[5:10]] == ["ok", "bridged", "lost", "lost", "ok"]
+    assert tr.stats["failures_few_inliers"] == 3 and tr.stats["bridged"] == 1
+    assert tr.stats["reinitialisations"] == 2
+    # a black frame cannot become a keyframe; frame 9 is tracked against the last good keyframe
+    assert all(r.keyframe is None for r in results[6:9])
+    assert pose_error(gt[9], results[9].T_w_c)[0] < 0.06
+
+
+def test_failure_against_the_keyframe_is_recovered_against_the_previous_frame(sequence):
+    """A keyframe policy that never asks for keyframes and a high inlier floor: the keyframe goes
+    stale, the previous frame still tracks, and that renews the keyframe (no failure counted)."""
+    frames, gt = sequence
+    cfg = OdometryConfig(min_inliers=120, kf_min_tracked_ratio=0.0, kf_min_inliers=0, kf_max_parallax=1.0,
+                         kf_max_translation_m=100.0, kf_max_rotation_deg=180.0, kf_max_interval_s=100.0)
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), cfg)
+    results = _run(tr, frames[:12])
+    assert tr.stats["recovered"] >= 2
+    assert tr.stats["failures_few_inliers"] == tr.stats["bridged"] == tr.stats["reinitialisations"] == 0
+    assert all(r.status in ("init", "ok") for r in results)
+    kfs = {r.keyframe.id: r.keyframe for r in results if r.keyframe is not None}
+    assert len(kfs) == tr.stats["recovered"] + 1          # only recoveries made keyframes
+    for k in kfs.values():
+        if k.prev_kf_id is not None:
+            np.testing.assert_allclose(kfs[k.prev_kf_id].T_w_c @ k.T_prev_c, k.T_w_c, atol=1e-9)
+            assert kfs[k.prev_kf_id].stereo.valid[k.matches_prev.idx0].all()
+    assert pose_error(gt[11], results[-1].T_w_c)[0] < 0.06
+
+
+def test_implausible_jump_is_flagged(sequence):
+    """The image of frame 8 stamped 5 ms after frame 7: 0.15 m in 5 ms is 30 m/s."""
+    frames, _ = sequence
+    frames = list(frames)
+    f = frames[8]
+    frames[8] = StereoFrame(f.index, frames[7].stamp + 0.005, f.left, f.right, True)
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(max_speed_mps=5.0))
+    results = _run(tr, frames[:10])
+    assert results[8].status == "bridged" and tr.stats["failures_jump"] == 1
+    assert np.linalg.norm(results[8].T_w_c[:3, 3] - results[7].T_w_c[:3, 3]) < 0.02   # 5 ms of motion
+    assert results[9].status == "ok"
+
+
+def test_frame_interval_mode_tracks_every_kth_frame_and_each_is_a_keyframe(sequence):
+    frames, gt = sequence
+    fe = CountingFrontend()
+    tr = Tracker(fe, CAM, StereoConfig(), OdometryConfig(mode="frame_interval", frame_interval=2))
+    results = _run(tr, frames)
+    assert all(r is None for r in results[1::2])
+    done = results[0::2]
+    assert all(r.keyframe is not None for r in done) and fe.n_extract == len(done)
+    assert tr.stats["skipped"] == N // 2 and tr.stats["keyframes"] == len(done)
+    assert pose_error(gt[N - 2], done[-1].T_w_c)[0] < 0.06
+    # the stride also applies to keyframe tracking, which keeps fewer keyframes
+    tr2 = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(mode="keyframe", frame_interval=2))
+    done2 = [r for r in _run(tr2, frames) if r is not None]
+    assert len(done2) == N // 2 and tr2.stats["keyframes"] < len(done2)
+    assert pose_error(gt[N - 2], done2[-1].T_w_c)[0] < 0.08      # 0.3 m steps: fewer inliers per keyframe
+
+
+def test_keypoint_stereo_mode_extracts_pairs_once_and_tracks(sequence):
+    frames, gt = sequence
+    fe = CountingFrontend()
+    tr = Tracker(fe, CAM, StereoConfig(method="keypoints"), OdometryConfig())
+    results = _run(tr, frames)
+    assert fe.n_pair == N and fe.n_extract == 0
+    assert all(r.disparity is None for r in results)
+    assert all(r.status in ("init", "ok") for r in results)
+    assert pose_error(gt[-1], results[-1].T_w_c)[0] < 0.15
+
+
+def test_unrectified_frames_are_refused(sequence):
+    frames, _ = sequence
+    f = frames[0]
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig())
+    with pytest.raises(ValueError, match="rectified"):
+        tr.track(StereoFrame(0, 0.0, f.left, f.right, rectified=False))
+
+
+def _sim3_aligned_error(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, float]:
+    from evo.core.geometry import umeyama_alignment
+
+    R, t, s = umeyama_alignment(est.T, ref.T, with_scale=True)
+    aligned = (s * (R @ est.T)).T + t
+    return np.linalg.norm(aligned - ref, axis=1), s
+
+
+@pytest.fixture(scope="module")
+def near_sequence():
+    """Boards 3-8 m away and 0.3 m steps: enough parallax for a 320x200 essential matrix."""
+    scene = forest_like_scene(0, near=3.0, far=8.0, backdrop=12.0)
+    poses = trajectory(8, step_m=0.3, yaw_deg_per_frame=0.8)
+    frames = [scene.render_stereo(CAM, T, i, i * 0.2)[0] for i, T in enumerate(poses)]
+    return frames, [inv_T(poses[0]) @ T for T in poses]
+
+
+def test_mono_gives_the_direction_and_a_sim3_consistent_path(near_sequence):
+    frames, gt = near_sequence
+    fe = CountingFrontend(1000)
+    tr = MonoTracker(fe, CAM.K, OdometryConfig())
+    results = _run(tr, frames)
+    assert all(r.status in ("init", "ok") for r in results)
+    assert fe.n_extract == len(frames)
+    est = np.array([r.T_w_c[:3, 3] for r in results])
+    ref = np.array([g[:3, 3] for g in gt])
+    angles = []
+    for i in range(1, len(frames)):
+        d_est = (inv_T(results[i - 1].T_w_c) @ results[i].T_w_c)[:3, 3]
+        d_ref = (inv_T(gt[i - 1]) @ gt[i])[:3, 3]
+        assert np.linalg.norm(d_est) == pytest.approx(1.0)              # unit steps, no scale
+        angles.append(np.degrees(np.arccos(np.clip(d_est @ d_ref / np.linalg.norm(d_ref), -1, 1))))
+    assert np.median(angles) < 5.0 and max(angles) < 10.0
+    err, scale = _sim3_aligned_error(est, ref)
+    path = np.sum(np.linalg.norm(np.diff(ref, axis=0), axis=1))
+    assert err.max() < 0.03 * path
+    assert scale == pytest.approx(0.3, rel=0.05)        # the true step length
+    kfs = [r.keyframe for r in results]
+    assert all(k is not None and not k.stereo.valid.any() for k in kfs)
+    assert all(k.prev_kf_id == p.id for p, k in zip(kfs, kfs[1:]))
+    assert all(len(k.matches_prev) >= OdometryConfig().min_inliers for k in kfs[1:])
+
+
+def test_mono_bridges_a_black_frame_and_skips_by_interval(near_sequence):
+    frames, gt = near_sequence
+    frames = list(frames)
+    frames[4] = _black(frames[4])
+    tr = MonoTracker(CountingFrontend(1000), CAM.K, OdometryConfig())
+    results = _run(tr, frames)
+    assert results[4].status == "bridged" and results[4].keyframe is None
+    assert tr.stats["failures_few_inliers"] == 1 and tr.stats["bridged"] == 1
+    assert results[5].status == "ok" and results[5].keyframe.prev_kf_id == results[3].keyframe.id
+    # the step over the gap spans two frame intervals: twice the unit length
+    step = inv_T(results[3].T_w_c) @ results[5].T_w_c
+    assert np.linalg.norm(step[:3, 3]) == pytest.approx(2.0)
+    tr2 = MonoTracker(CountingFrontend(1000), CAM.K, OdometryConfig(frame_interval=2))
+    res2 = _run(tr2, near_sequence[0])
+    assert [r is None for r in res2] == [False, True] * 4 and tr2.stats["skipped"] == 4
+
+
+def test_mono_standing_still_is_no_step_and_no_failure(near_sequence):
+    frames, _ = near_sequence
+    f = frames[2]
+    still = [frames[0], frames[1], f, StereoFrame(f.index + 100, f.stamp + 0.1, f.left, f.right, True), frames[3]]
+    tr = MonoTracker(CountingFrontend(1000), CAM.K, OdometryConfig())
+    results = _run(tr, still)
+    assert [r.status for r in results] == ["init", "ok", "ok", "ok", "ok"]
+    assert results[3].keyframe is None and results[3].ref_kf_id == results[2].keyframe.id
+    np.testing.assert_allclose(results[3].T_w_c, results[2].T_w_c)
+    assert tr.stats["stationary"] == 1 and tr.stats["failures_few_inliers"] == 0
+    assert results[4].keyframe.prev_kf_id == results[2].keyframe.id
