@@ -274,7 +274,10 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         frame = calib.rectify(frame)
         state.time("rectify_ms", (time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
-        res: FrameResult = tracker.track(frame)
+        res: FrameResult | None = tracker.track(frame)
+        if res is None:  # skipped by odometry.frame_interval (the original system's fixed interval)
+            bar.update(1)
+            continue
         state.time("track_ms", (time.perf_counter() - t0) * 1e3)
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
@@ -384,6 +387,11 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         metrics["map"] = _write_maps(cfg, builder, kf_poses_by_name, best, out, bag, cam_traj, gt, camera)
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
     metrics["timings"] = {k: _stats_ms(v) for k, v in state.timings.items()}
+    ba_ms = state.timings.get("local_ba_total_ms", [])
+    if ba_ms:
+        n = min(100, max(1, len(ba_ms) // 2))   # the first and last 100 keyframes (halves of shorter runs)
+        metrics["timings"]["local_ba_first_last"] = {
+            "n_each": n, "first_median_ms": float(np.median(ba_ms[:n])), "last_median_ms": float(np.median(ba_ms[-n:]))}
     metrics["timings"]["total_s"] = time.perf_counter() - t_start
     metrics["timings"]["fps"] = len(state.frames) / max(metrics["timings"]["total_s"], 1e-9)
     metrics["peak_rss_mb"] = max(peak_rss_mb, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
