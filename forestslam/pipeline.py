@@ -28,7 +28,7 @@ from forestslam.calibration import StereoCalibration
 from forestslam.config import Config, dump_config, read_yaml, CalibrationConfig
 from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory
-from frontend.geometry import inv_T, pose_error
+from frontend.geometry import inv_T
 from frontend.io import write_text_atomic
 from frontend.types import FrameResult, Keyframe
 
@@ -147,46 +147,22 @@ def anchored_trajectory(state: RunState, kf_poses: dict[int, np.ndarray]) -> tup
     return np.asarray(stamps), np.stack(poses) if poses else np.zeros((0, 4, 4))
 
 
-def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, accepted: list[dict[str, Any]],
-                       cfg: Config) -> dict[str, Any] | None:
-    """Which accepted loops are true revisits, and how many true revisits were found."""
+def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, closer, cfg: Config) -> dict[str, Any] | None:
+    """Which accepted loops are true revisits, how many true revisits were found (loop.evaluation).
+
+    `gt_cam`: ground truth of the camera the keyframes are in (the rectified left camera)."""
+    from loop.evaluation import Thresholds, evaluate_loops
+
     if gt_cam is None or not state.kf_stamps:
         return None
     ids = sorted(state.kf_stamps)
-    stamps = np.array([state.kf_stamps[i] for i in ids])
-    gt_kf, covered = gt_cam.interpolate(stamps)
-    if not covered.all():
-        ids = [i for i, c in zip(ids, covered) if c]
-        stamps = stamps[covered]
-    P = {i: T for i, T in zip(ids, gt_kf.poses)}
-    dmax, amax = cfg.eval.revisit_max_dist_m, cfg.eval.revisit_max_angle_deg
-
-    def is_revisit(i: int, j: int) -> bool:
-        if i not in P or j not in P:
-            return False
-        d, a = pose_error(P[i], P[j])
-        return d <= dmax and a <= amax
-
-    true_acc = sum(1 for lp in accepted if is_revisit(lp["i"], lp["j"]))
-    # a query keyframe j is a true revisit when an earlier keyframe outside the loop closer's
-    # exclusion window is within the thresholds
-    excl_n, excl_s = cfg.loop.exclude_recent_kf, cfg.loop.exclude_recent_s
-    revisit_queries = []
-    pos = np.stack([P[i][:3, 3] for i in ids]) if ids else np.zeros((0, 3))
-    for k, j in enumerate(ids):
-        for m in range(k):
-            i = ids[m]
-            if k - m <= excl_n or stamps[k] - stamps[m] <= excl_s:
-                continue
-            if np.linalg.norm(pos[k] - pos[m]) <= dmax and is_revisit(i, j):
-                revisit_queries.append(j)
-                break
-    found = {lp["j"] for lp in accepted}
-    # a revisit counts as found when a loop was accepted for it or for a keyframe within 2 of it
-    n_found = sum(1 for j in revisit_queries if any(abs(j - f) <= 2 for f in found))
-    return {"accepted_true": true_acc, "accepted_false": len(accepted) - true_acc,
-            "true_revisit_keyframes": len(revisit_queries), "true_revisit_keyframes_found": n_found,
-            "thresholds": {"max_dist_m": dmax, "max_angle_deg": amax}}
+    gt_kf, covered = gt_cam.interpolate(np.array([state.kf_stamps[i] for i in ids]))
+    gt = {i: T for i, T in zip([i for i, c in zip(ids, covered) if c], gt_kf.poses)}
+    th = Thresholds(max_dist_m=cfg.eval.revisit_max_dist_m, max_angle_deg=cfg.eval.revisit_max_angle_deg,
+                    exclude_kf=cfg.loop.exclude_recent_kf, exclude_s=cfg.loop.exclude_recent_s)
+    res = evaluate_loops(state.kf_stamps, gt, state.loops, th, candidates=closer.candidate_log())
+    res.pop("loops", None)  # per-loop rows are in loop_diagnostics.json
+    return res
 
 
 def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
@@ -310,7 +286,8 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                 for c in constraints:
                     backend.add_loop(c.i, c.j, c.T_i_j)
                     state.loops.append({"i": c.i, "j": c.j, "n_inliers": c.n_inliers,
-                                        "inlier_ratio": c.inlier_ratio, "reproj_error_px": c.reproj_error_px})
+                                        "inlier_ratio": c.inlier_ratio, "reproj_error_px": c.reproj_error_px,
+                                        "T_i_j": c.T_i_j.tolist()})
                 if constraints:
                     t0 = time.perf_counter()
                     backend.optimize_global()
@@ -380,7 +357,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
             metrics["trajectories"][name] = m
         if closer is not None:
             metrics["loop"]["ground_truth"] = _loop_ground_truth(state, gt.transformed(T_right=T_left_rect),
-                                                                  state.loops, cfg)
+                                                                  closer, cfg)
     # --- map -----------------------------------------------------------------------------------
     if builder is not None:
         t0 = time.perf_counter()

@@ -79,8 +79,13 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
     lp = metrics.get("loop")
     if lp:
         keys = ("queries", "candidates", "verified", "accepted")
-        print("loops: " + ", ".join(f"{k} {lp.get(k)}" for k in keys if k in lp)
-              + (f", ground truth {lp['ground_truth']}" if lp.get("ground_truth") else ""))
+        print("loops: " + ", ".join(f"{k} {lp.get(k)}" for k in keys if k in lp))
+        g = lp.get("ground_truth")
+        if g:
+            print(f"  against ground truth: {g['accepted_true']} true, {g['accepted_false']} false, "
+                  f"{g['accepted_wrong_transform']} with a wrong transform; revisits found: "
+                  f"{g['revisit_events_found']}/{g['revisit_events']} events, "
+                  f"{g['true_revisit_keyframes_found']}/{g['true_revisit_keyframes']} keyframes")
     mp = (metrics.get("map") or {}).get("eval")
     if mp:
         for name, m in mp.items():
