@@ -284,7 +284,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                 constraints = closer.process(kf, est)
                 state.time("loop_total_ms", (time.perf_counter() - t0) * 1e3)
                 for c in constraints:
-                    backend.add_loop(c.i, c.j, c.T_i_j)
+                    backend.add_loop(c.i, c.j, c.T_i_j, closer.noise_sigmas())
                     state.loops.append({"i": c.i, "j": c.j, "n_inliers": c.n_inliers,
                                         "inlier_ratio": c.inlier_ratio, "reproj_error_px": c.reproj_error_px,
                                         "T_i_j": c.T_i_j.tolist()})
