@@ -4,6 +4,7 @@ the baselines are computed side by side, and bad input fails without touching th
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -102,3 +103,34 @@ def test_cli_names_missing_bag_and_bad_override(tmp_path):
     r = subprocess.run([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(bag), "--out", str(tmp_path / "o"),
                         "--set", "features.max_keypoints=lots"], capture_output=True, text=True)
     assert r.returncode == 2 and "features.max_keypoints" in r.stderr
+
+
+def test_superpoint_superglue_runs_the_whole_run_path_on_official_layout_weights(tiny_bag, tmp_path):
+    """The original system's front end, on random weights laid out as Magic Leap's files: the run
+    completes and writes its outputs; tracking on random weights is meaningless and is not scored."""
+    import torch
+    from test_superglue import official_superglue_shapes, official_superpoint_shapes, random_state_dict
+
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    torch.save(random_state_dict(official_superpoint_shapes(), 1), weights / "superpoint_v1.pth")
+    torch.save(random_state_dict(official_superglue_shapes(), 2), weights / "superglue_outdoor.pth")
+    cfg = load_config(config_path("synthetic.yaml"),
+                      ["features.name=superpoint+superglue", f"features.weights_dir={weights}",
+                       "features.max_keypoints=256", "dataset.max_frames=6", "mapping.enabled=false"])
+    out = tmp_path / "run"
+    metrics = run_sequence(cfg, tiny_bag, out, progress=False)
+    assert metrics["features"] == "superpoint+superglue" and metrics["frames"] == 6
+    assert (out / "trajectory_odometry.tum").is_file() and (out / "metrics.json").is_file()
+    assert metrics["tracking"]["frames"] == 6
+
+
+def test_missing_superpoint_weights_is_a_clear_error_before_anything_is_written(tiny_bag, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(tiny_bag), "--out",
+                        str(tmp_path / "o"), "--features", "superpoint+superglue",
+                        "--set", f"features.weights_dir={tmp_path / 'empty'}"],
+                       capture_output=True, text=True,
+                       env={**os.environ, "FORESTSLAM_WEIGHTS": str(tmp_path / "none"), "HOME": str(tmp_path)})
+    assert r.returncode == 2, r.stderr
+    assert "superpoint_v1.pth" in r.stderr and "non-commercial" in r.stderr
+    assert not (tmp_path / "o").exists()
