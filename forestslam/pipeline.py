@@ -222,6 +222,11 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     use_backend = stereo_mode and cfg.backend.enabled
     use_loop = use_backend and cfg.loop.enabled
     use_map = stereo_mode and cfg.mapping.enabled
+    map_skipped = None
+    if cfg.mapping.enabled and not stereo_mode:
+        map_skipped = ("monocular mode has no stereo depth, and building the map from a LiDAR topic "
+                       "is not implemented yet: no map.ply for this run")
+        log.warning(map_skipped)
     backend = backend_ba = closer = builder = stereo_for_map = None
     if use_backend:
         from backend import Backend
@@ -363,6 +368,8 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         t0 = time.perf_counter()
         metrics["map"] = _write_maps(cfg, builder, kf_poses_by_name, best, out, bag, cam_traj, gt, camera)
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
+    if map_skipped:
+        metrics["map"] = {"skipped": map_skipped}
     metrics["timings"] = {k: _stats_ms(v) for k, v in state.timings.items()}
     ba_ms = state.timings.get("local_ba_total_ms", [])
     if ba_ms:
