@@ -248,7 +248,6 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     state = RunState()
     n_total = len(seq)
     bar = tqdm(total=n_total, desc="forest-slam", unit="frame", disable=not progress, dynamic_ncols=True)
-    last_kf_id = None
     for frame in seq:
         t0 = time.perf_counter()
         frame = apply_degradation(frame, cfg.degradation)
@@ -266,7 +265,6 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                                          None if res.T_kf_c is None else res.T_kf_c.copy(), res.status))
         kf: Keyframe | None = res.keyframe
         if kf is not None:
-            last_kf_id = kf.id
             state.kf_stamps[kf.id] = kf.stamp
             state.kf_frame_index[kf.id] = kf.frame_index
             state.kf_odometry[kf.id] = kf.T_w_c.copy()
@@ -325,15 +323,15 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     # report the physical (raw) left camera: T_w_left = T_w_rect @ T_rect_left, world = first rectified frame
     cam_traj = {k: t.transformed(T_right=T_rect_left, frame="left_camera") for k, t in trajectories.items()}
     for name, traj in cam_traj.items():
-        traj.comment = [f"forest-slam {name} trajectory of the left camera (OpenCV frame), "
-                        f"sequence {bag.name}, features {cfg.features.name}, mode {cfg.mode}"]
+        traj.comment = [f"forest-slam {name} trajectory of the left camera (OpenCV frame) in the world of the "
+                        f"first rectified left camera; sequence {bag.name}, features {cfg.features.name}, "
+                        f"mode {cfg.mode}"]
         traj.write_tum(out / TRAJECTORY_FILES[name])
     best = "slam" if "slam" in cam_traj else ("ba" if "ba" in cam_traj else "odometry")
     if best != "odometry":
         cam_traj[best].write_tum(out / "trajectory_optimised.tum")
 
     # --- metrics ------------------------------------------------------------------------------
-    peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     metrics: dict[str, Any] = {
         "sequence": str(bag), "features": cfg.features.name, "mode": cfg.mode,
         "frames": len(state.frames), "keyframes": len(state.kf_stamps),
@@ -378,7 +376,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
             "n_each": n, "first_median_ms": float(np.median(ba_ms[:n])), "last_median_ms": float(np.median(ba_ms[-n:]))}
     metrics["timings"]["total_s"] = time.perf_counter() - t_start
     metrics["timings"]["fps"] = len(state.frames) / max(metrics["timings"]["total_s"], 1e-9)
-    metrics["peak_rss_mb"] = max(peak_rss_mb, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+    metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     _write_plots(out, cam_traj, gt, state, metrics)
     write_json(out / "metrics.json", metrics)
     try:
