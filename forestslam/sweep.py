@@ -263,6 +263,23 @@ def rows_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_study(out: Path, stem: str, md: str, data: Any, results: Sequence[SweepResult]) -> int:
+    """Write `<stem>.md` / `<stem>.json` (tables and runs) into `out`, print them; exit code 1 if a task failed."""
+    import json
+
+    from frontend.io import write_text_atomic
+
+    runs = results_table_markdown(results)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / f"{stem}.md", md + "\nRuns\n\n" + runs)
+    write_text_atomic(out / f"{stem}.json", json.dumps(
+        {"tables": data, "runs": [r.to_dict() for r in results]}, indent=2, default=str))
+    print(md)
+    print(runs, end="")
+    print(f"tables: {out / (stem + '.md')}")
+    return 0 if all(r.ok for r in results) else 1
+
+
 def results_table_markdown(results: Sequence[SweepResult]) -> str:
     """The sweep's results as one markdown table, failures listed below it with their log tails."""
     md = rows_markdown(results_rows(results))

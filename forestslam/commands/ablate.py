@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 DEFAULT_FEATURES = "orb+bf,superpoint+superglue,aliked+lightglue"
@@ -49,8 +48,7 @@ def _split(text: str, what: str) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.sweep import SweepTask, ablation_tables, results_table_markdown, run_grid, task_config
-    from frontend.io import write_text_atomic
+    from forestslam.sweep import SweepTask, ablation_tables, run_grid, task_config, write_study
 
     bags = ([args.bag] if args.bag else []) + list(args.bags)
     if not bags:
@@ -81,12 +79,4 @@ def run(args: argparse.Namespace) -> int:
                                        kwargs={"match_pictures": k == worst and not args.no_match_pictures}))
     results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
     md, data = ablation_tables(results, features=features, blurs=blurs, trajectory=args.trajectory)
-    runs = results_table_markdown(results)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "ablation.md", md + "\nRuns\n\n" + runs)
-    write_text_atomic(args.out / "ablation.json", json.dumps(
-        {"tables": data, "runs": [r.to_dict() for r in results]}, indent=2, default=str))
-    print(md)
-    print(runs, end="")
-    print(f"tables: {args.out / 'ablation.md'}")
-    return 0 if all(r.ok for r in results) else 1
+    return write_study(args.out, "ablation", md, data, results)

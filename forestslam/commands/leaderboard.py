@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from forestslam.commands.ablate import add_sweep_args
@@ -34,8 +33,7 @@ def find_sequences(folder: Path) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.sweep import SweepTask, leaderboard_tables, results_table_markdown, run_grid, task_config
-    from frontend.io import write_text_atomic
+    from forestslam.sweep import SweepTask, leaderboard_tables, run_grid, task_config, write_study
 
     if not args.bags.is_dir():
         raise UserError(f"--bags must be a folder of sequences: {args.bags}")
@@ -48,12 +46,4 @@ def run(args: argparse.Namespace) -> int:
                        bag=str(p.resolve())) for p in seqs]
     results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
     md, data = leaderboard_tables(results)
-    runs = results_table_markdown(results)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "leaderboard.md", md + "\nRuns\n\n" + runs)
-    write_text_atomic(args.out / "leaderboard.json", json.dumps(
-        {"tables": data, "runs": [r.to_dict() for r in results]}, indent=2, default=str))
-    print(md)
-    print(runs, end="")
-    print(f"tables: {args.out / 'leaderboard.md'}")
-    return 0 if all(r.ok for r in results) else 1
+    return write_study(args.out, "leaderboard", md, data, results)
