@@ -93,11 +93,15 @@ class StereoMatcher:
         disp[invalid] = np.nan
         return disp
 
-    def points_from_disparity(self, features: Features, disparity: np.ndarray) -> StereoPoints:
+    def points_from_disparity(self, features: Features, disparity: np.ndarray, left: np.ndarray | None = None,
+                              right: np.ndarray | None = None) -> StereoPoints:
         """Stereo points at the left keypoints from a disparity map (bilinear sub-pixel lookup).
 
         A keypoint is valid when its four neighbouring disparities are valid, differ by at most
-        `subpixel_max_spread_px`, and the interpolated depth is inside the depth range."""
+        `subpixel_max_spread_px`, and the interpolated depth is inside the depth range. With the
+        rectified images given and `refine_subpixel`, each disparity is refined by 1-D Lucas-Kanade
+        tracking of the keypoint's patch into the right image (SGBM's sub-pixel step is biased low
+        by a few hundredths of a pixel at short range; see tools/stereo_bias.py)."""
         uv = np.asarray(features.keypoints_uv, np.float64).reshape(-1, 2)
         n = uv.shape[0]
         out = empty_stereo(n)
@@ -127,8 +131,28 @@ class StereoMatcher:
         d = (d00 * (1 - fu) * (1 - fv) + d10 * fu * (1 - fv) + d01 * (1 - fu) * fv + d11 * fu * fv)
         ok &= np.isfinite(d) & (d >= self.d_min) & (d <= self.d_max) & (d > 0)
         sel = idx[ok]
-        self._fill(out, sel, uv[sel], d[ok], uv[sel, 1])
+        d = d[ok]
+        if self.cfg.refine_subpixel and left is not None and right is not None and sel.size:
+            d = self._refine(_grey(left), _grey(right), uv[sel], d)
+            keep = np.isfinite(d) & (d >= self.d_min) & (d <= self.d_max)
+            sel, d = sel[keep], d[keep]
+        self._fill(out, sel, uv[sel], d, uv[sel, 1])
         return out
+
+    def _refine(self, gl: np.ndarray, gr: np.ndarray, uv: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Disparities refined by Lucas-Kanade from (u - d, v) in the right image; a keypoint whose
+        track fails, leaves its row by 0.5 px or moves by more than 1 px keeps the SGBM value."""
+        p0 = uv.astype(np.float32).reshape(-1, 1, 2)
+        p1 = p0.copy()
+        p1[:, 0, 0] -= d.astype(np.float32)
+        w = int(self.cfg.refine_window_px)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(gl, gr, p0, p1, winSize=(w, w), maxLevel=0,
+                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
+        p1 = p1.reshape(-1, 2).astype(np.float64)
+        d_ref = uv[:, 0] - p1[:, 0]
+        ok = st.reshape(-1).astype(bool) & (np.abs(p1[:, 1] - uv[:, 1]) < 0.5) & (np.abs(d_ref - d) < 1.0)
+        return np.where(ok, d_ref, d)
 
     # --- sparse ---------------------------------------------------------------------------
     def points_from_matches(self, feat_left: Features, feat_right: Features, matches: Matches) -> StereoPoints:

@@ -171,7 +171,7 @@ class Tracker(FrameSkipper):
             stereo = self.stereo.points_from_matches(fl, fr, lr)
         else:
             disparity = self.stereo.compute_disparity(frame.left, frame.right)
-            stereo = self.stereo.points_from_disparity(fl, disparity)
+            stereo = self.stereo.points_from_disparity(fl, disparity, frame.left, frame.right)
         timings["depth"] = (time.perf_counter() - t0) * 1e3
         return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(frame.left)), disparity
 

@@ -115,6 +115,32 @@ def test_subpixel_disparity_at_keypoints_is_bilinear():
     np.testing.assert_allclose(project(CAM.K, sp.points_c), uv, atol=1e-6)
 
 
+def test_lucas_kanade_refinement_brings_keypoint_disparities_closer_to_the_truth(rendered):
+    """On the exact planar scene, refining SGBM's disparity at keypoints by 1-D Lucas-Kanade halves
+    the median disparity error at least (SGBM's sub-pixel step is coarse)."""
+    frame, depth = rendered
+    rng = np.random.default_rng(3)
+    smooth = _smooth_mask(depth, radius=6)
+    vs, us = np.nonzero(smooth[10:-10, 110:-10])
+    pick = rng.choice(len(us), 400, replace=False)
+    uv = np.column_stack([us[pick] + 110 + rng.uniform(0, 1, 400), vs[pick] + 10 + rng.uniform(0, 1, 400)])
+    feats = _feat(uv)
+    gt = CAM.fx * CAM.baseline / depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    plain = StereoMatcher(StereoConfig(), CAM)
+    refined = StereoMatcher(StereoConfig(refine_subpixel=True), CAM)
+    disp = plain.compute_disparity(frame.left, frame.right)
+    a = plain.points_from_disparity(feats, disp, frame.left, frame.right)     # refinement off: images ignored
+    b = refined.points_from_disparity(feats, disp, frame.left, frame.right)
+    ok = a.valid & b.valid
+    assert ok.sum() > 300
+    err_a = np.abs(uv[ok, 0] - a.uv_right[ok, 0] - gt[ok])
+    err_b = np.abs(uv[ok, 0] - b.uv_right[ok, 0] - gt[ok])
+    assert np.median(err_b) < 0.5 * np.median(err_a), (np.median(err_a), np.median(err_b))
+    # the row and the depth follow the refined disparity
+    np.testing.assert_allclose(b.uv_right[ok, 1], uv[ok, 1])
+    np.testing.assert_allclose(b.points_c[ok, 2], CAM.fx * CAM.baseline / (uv[ok, 0] - b.uv_right[ok, 0]))
+
+
 def test_subpixel_lookup_rejects_invalid_or_disagreeing_neighbours():
     disp = np.full((CAM.height, CAM.width), 12.0, np.float32)
     disp[40, 101] = np.nan                       # a NaN neighbour of (100.5, 40.5)
