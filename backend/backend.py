@@ -24,6 +24,7 @@ from backend.local_ba import LocalBAStats, cull_landmarks, local_bundle_adjustme
 from backend.pose_graph import Loop, full_bundle_adjustment, optimize_pose_graph
 from backend.tracks import Observation, Tracks
 from frontend.geometry import inv_T, transform_points
+from frontend.stats import summary
 from frontend.types import Keyframe, StereoCamera
 
 log = logging.getLogger(__name__)
@@ -198,7 +199,6 @@ class Backend:
         return self.tracks.as_arrays()
 
     def metrics(self) -> dict:
-        t = np.array([s.time_ms for s in self.stats]) if self.stats else np.zeros(1)
         return {
             "keyframes": len(self._poses),
             "landmarks": len(self.tracks),
@@ -207,8 +207,7 @@ class Backend:
             "culled_landmarks": int(sum(s.n_culled for s in self.stats)),
             "odometry_between_factors": len(self._betweens),
             "local_ba_failures": int(sum(not s.ok for s in self.stats)),
-            "local_ba_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95)),
-                            "max": float(t.max())},
+            "local_ba_ms": summary([s.time_ms for s in self.stats]),
             "global_opt_ms": float(sum(self._global_ms)),
             "global_optimisations": len(self._global_ms),
             "loops": len(self._loops),

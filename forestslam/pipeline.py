@@ -30,6 +30,7 @@ from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory
 from frontend.geometry import inv_T
 from frontend.io import write_text_atomic
+from frontend.stats import summary
 from frontend.types import FrameResult, Keyframe
 
 log = logging.getLogger("forestslam.pipeline")
@@ -39,13 +40,6 @@ TRAJECTORY_FILES = {
     "ba": "trajectory_ba.tum",
     "slam": "trajectory_slam.tum",
 }
-
-
-def _stats_ms(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"median": float("nan"), "p95": float("nan"), "max": float("nan"), "n": 0}
-    a = np.asarray(values, dtype=float)
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()), "n": int(a.size)}
 
 
 def _json_default(o: Any) -> Any:
@@ -368,7 +362,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
     if map_skipped:
         metrics["map"] = {"skipped": map_skipped}
-    metrics["timings"] = {k: _stats_ms(v) for k, v in state.timings.items()}
+    metrics["timings"] = {k: summary(v) for k, v in state.timings.items()}
     ba_ms = state.timings.get("local_ba_total_ms", [])
     if ba_ms:
         n = min(100, max(1, len(ba_ms) // 2))   # the first and last 100 keyframes (halves of shorter runs)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from frontend.geometry import inv_T, pose_error
+from frontend.stats import summary
 from frontend.types import Keyframe, LoopConstraint, StereoCamera
 from loop.config import LoopConfig
 from loop.database import KeyframeDatabase, matchable_features
@@ -35,14 +36,6 @@ log = logging.getLogger(__name__)
 class _Loop:
     v: Verification
     confirmed_by: str = ""
-
-
-def _stats(xs: list[float]) -> dict:
-    if not xs:
-        return {"n": 0, "median": None, "p95": None, "mean": None, "max": None}
-    a = np.asarray(xs, float)
-    return {"n": int(a.size), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-            "mean": float(a.mean()), "max": float(a.max())}
 
 
 class LoopCloser:
@@ -219,8 +212,8 @@ class LoopCloser:
             "rejected_by_reason": dict(sorted(self._reasons.items())),
             "place_method": self.cfg.place_method,
             "vocabulary_builds": list(self.db.vocab_builds),
-            "detect_ms": _stats(self._detect_ms),
-            "verify_ms": _stats(self._verify_ms),
+            "detect_ms": summary(self._detect_ms),
+            "verify_ms": summary(self._verify_ms),
             "accepted_loops": acc,
         }
 

@@ -262,7 +262,9 @@ def test_metrics_and_api_errors():
     m = be.metrics()
     for key in ("keyframes", "landmarks", "observations", "removed_outliers", "local_ba_ms", "global_opt_ms", "loops"):
         assert key in m
-    assert set(m["local_ba_ms"]) == {"median", "p95", "max"}
+    ba = m["local_ba_ms"]
+    assert set(ba) == {"n", "median", "p95", "mean", "max"}
+    assert ba["n"] == 4 and 0 < ba["median"] <= ba["p95"] <= ba["max"]
     with pytest.raises(KeyError):
         be.add_loop(0, 99, np.eye(4))
     with pytest.raises(ValueError):
