@@ -61,6 +61,9 @@ class OdometryConfig(_Strict):
     pnp_reprojection_px: float = 1.0
     pnp_refine: bool = True                  # LM refinement on the inliers
     min_points: int = 6
+    # a new keyframe's matches to the previous keyframe that reach the back end: PnP inliers plus
+    # the matches within this many pixels of the tracked pose (0 = PnP inliers only)
+    kf_assoc_gate_px: float = Field(3.0, ge=0)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
     kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had

@@ -96,6 +96,24 @@ class _Frame:
     ok: bool = True
 
 
+def _sampson_px(T_c_ref: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) Sampson distance in pixels of pixel pairs to the epipolar geometry of T_c_ref."""
+    R, t = T_c_ref[:3, :3], T_c_ref[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ tx @ R @ Kinv
+    x0 = np.column_stack([uv_ref, np.ones(len(uv_ref))])
+    x1 = np.column_stack([uv_cur, np.ones(len(uv_cur))])
+    Fx0 = x0 @ F.T
+    Ftx1 = x1 @ F
+    num = np.sum(x1 * Fx0, axis=1)
+    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.abs(num) / np.sqrt(den)
+    d[~np.isfinite(d)] = np.inf
+    return d
+
+
 @dataclass
 class _Attempt:
     ok: bool
@@ -106,6 +124,7 @@ class _Attempt:
     inlier_matches: Matches       # idx0 in the reference's features, idx1 in the current's
     candidate_matches: Matches    # all matches whose reference keypoint has depth
     parallax_px: float = 0.0      # median image displacement of the inliers
+    all_matches: Matches = field(default_factory=Matches.empty)   # everything the matcher returned
 
 
 class Tracker(FrameSkipper):
@@ -212,7 +231,8 @@ class Tracker(FrameSkipper):
         new_kf = self._wants_keyframe(cur, T_kf_c, len(kf_matches), att.parallax_px) or not att.ok
         self._last = cur
         if new_kf:
-            k = self._make_keyframe(cur, kf, kf_matches, T_kf_c)
+            assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
+            k = self._make_keyframe(cur, kf, assoc, T_kf_c)
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
                                ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
         return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
@@ -290,7 +310,7 @@ class Tracker(FrameSkipper):
         timings["pnp"] = timings.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
         inl = m3.select(pnp.inliers) if len(m3) else m3
         T_ref_c = inv_T(pnp.T_cur_ref)
-        att = _Attempt(False, "few_inliers", T_ref_c, len(m), pnp.n_inliers, inl, m3)
+        att = _Attempt(False, "few_inliers", T_ref_c, len(m), pnp.n_inliers, inl, m3, all_matches=m)
         if len(inl):
             d = ref_features.keypoints_uv[inl.idx0] - cur.features.keypoints_uv[inl.idx1]
             att.parallax_px = float(np.median(np.linalg.norm(d, axis=1)))
@@ -309,6 +329,33 @@ class Tracker(FrameSkipper):
         att.ok = True
         att.reason = ""
         return att
+
+    def _association_matches(self, kf: Keyframe, cur: _Frame, att: _Attempt, T_kf_c: np.ndarray) -> Matches:
+        """The matches a new keyframe hands to the back end for data association: the PnP inliers
+        plus every other match that agrees with the tracked pose within `kf_assoc_gate_px`
+        (reprojection of the keyframe's stereo point, or the Sampson distance to the epipolar line
+        where the keyframe's keypoint has no depth). PnP's 1 px inliers alone would give bundle
+        adjustment only what PnP already fitted; the wider gate lets it weigh more observations
+        (its own chi-square test removes the bad ones)."""
+        gate = self.cfg.kf_assoc_gate_px
+        m = att.all_matches
+        if gate <= 0 or not len(m):
+            return att.inlier_matches
+        T_c_kf = inv_T(T_kf_c)
+        uv0 = kf.features.keypoints_uv[m.idx0].astype(float)
+        uv1 = cur.features.keypoints_uv[m.idx1].astype(float)
+        valid = np.asarray(kf.stereo.valid, bool)[m.idx0]
+        err = np.full(len(m), np.inf)
+        if valid.any():
+            err[valid] = reprojection_errors(T_c_kf, kf.stereo.points_c[m.idx0[valid]], uv1[valid], self.K)
+        mono = ~valid
+        if mono.any():
+            err[mono] = _sampson_px(T_c_kf, uv0[mono], uv1[mono], self.K)
+        keep = err <= gate
+        inl = set(zip(att.inlier_matches.idx0.tolist(), att.inlier_matches.idx1.tolist()))
+        if inl:                                      # the PnP inliers always stay
+            keep |= np.array([(a, b) in inl for a, b in zip(m.idx0.tolist(), m.idx1.tolist())])
+        return m.select(keep)
 
     def _wants_keyframe(self, cur: _Frame, T_kf_c: np.ndarray, n_inliers: int, parallax_px: float) -> bool:
         c = self.cfg

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
+import cv2
 import numpy as np
 import pytest
 
@@ -14,7 +15,8 @@ from planar_scene import forest_like_scene, small_camera, trajectory  # noqa: E4
 from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
 from frontend.geometry import inv_T, pose_error
 from frontend.mono import MonoTracker
-from frontend.tracker import Tracker
+from frontend.pnp import reprojection_errors
+from frontend.tracker import Tracker, _sampson_px
 from frontend.types import StereoFrame
 
 CAM = small_camera()
@@ -80,9 +82,11 @@ def test_keyframe_tracking_recovers_the_motion(sequence):
     assert [k.id for k in kfs] == list(range(len(kfs)))
 
 
-def test_frame_results_and_keyframes_are_consistent(sequence):
+@pytest.mark.parametrize("gate_px", [0.0, 3.0])
+def test_frame_results_and_keyframes_are_consistent(sequence, gate_px):
     frames, _ = sequence
-    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig())
+    cfg = OdometryConfig(kf_assoc_gate_px=gate_px)
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), cfg)
     results = _run(tr, frames)
     kf_pose = {}
     prev = None
@@ -99,9 +103,21 @@ def test_frame_results_and_keyframes_are_consistent(sequence):
             if prev is not None:
                 assert k.prev_kf_id == prev.id
                 m = k.matches_prev
-                assert len(m) >= OdometryConfig().min_inliers
                 assert m.idx0.max() < len(prev.features) and m.idx1.max() < len(k.features)
-                assert prev.stereo.valid[m.idx0].all()          # tracked on the previous keyframe's 3D points
+                assert len(set(m.idx1.tolist())) == len(m)      # one match per keypoint of the new keyframe
+                valid = prev.stereo.valid[m.idx0]
+                assert valid.sum() >= cfg.min_inliers
+                if gate_px == 0:
+                    assert valid.all()                          # only the PnP inliers on the previous 3D points
+                else:                                           # everything handed on agrees with the pose
+                    T_c_prev = inv_T(k.T_prev_c)
+                    uv1 = k.features.keypoints_uv[m.idx1].astype(float)
+                    err = reprojection_errors(T_c_prev, prev.stereo.points_c[m.idx0[valid]], uv1[valid], CAM.K)
+                    assert np.all(err <= max(gate_px, cfg.pnp_reprojection_px) + 1e-6)
+                    if (~valid).any():
+                        d = _sampson_px(T_c_prev, prev.features.keypoints_uv[m.idx0[~valid]].astype(float),
+                                        uv1[~valid], CAM.K)
+                        assert np.all(d <= gate_px + 1e-6)
                 np.testing.assert_allclose(prev.T_w_c @ k.T_prev_c, k.T_w_c, atol=1e-9)
             else:
                 assert k.prev_kf_id is None
@@ -282,3 +298,31 @@ def test_mono_standing_still_is_no_step_and_no_failure(near_sequence):
     np.testing.assert_allclose(results[3].T_w_c, results[2].T_w_c)
     assert tr.stats["stationary"] == 1 and tr.stats["failures_few_inliers"] == 0
     assert results[4].keyframe.prev_kf_id == results[2].keyframe.id
+
+
+def reprojection_uv(T_c_w, P, K):
+    p = P @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    return np.column_stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]])
+
+
+def test_sampson_distance_measures_the_epipolar_error():
+    rng = np.random.default_rng(3)
+    K = CAM.K
+    T_c_ref = np.eye(4)
+    T_c_ref[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
+    T_c_ref[:3, 3] = [0.3, -0.05, 0.4]
+    P = np.column_stack([rng.uniform(-3, 3, 50), rng.uniform(-2, 2, 50), rng.uniform(4, 15, 50)])
+    uv0 = reprojection_uv(np.eye(4), P, K)
+    uv1 = reprojection_uv(T_c_ref, P, K)
+    assert np.all(_sampson_px(T_c_ref, uv0, uv1, K) < 1e-6)      # exact correspondences
+    # move each current point 2 px across its epipolar line: the Sampson distance, a first-order
+    # estimate of the smallest correction of both points, lies between 2/sqrt(2) and 2 px
+    R, t = T_c_ref[:3, :3], T_c_ref[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    lines = np.column_stack([uv0, np.ones(len(uv0))]) @ F.T
+    normal = lines[:, :2] / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    d = _sampson_px(T_c_ref, uv0, uv1 + 2.0 * normal, K)
+    assert np.all(d > 2.0 / np.sqrt(2) - 0.05) and np.all(d < 2.0 + 1e-6)
+    d_along = _sampson_px(T_c_ref, uv0, uv1 + 2.0 * normal[:, ::-1] * [1, -1], K)   # along the line
+    assert np.all(d_along < 0.05)
