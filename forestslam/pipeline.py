@@ -371,6 +371,8 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     metrics["timings"]["total_s"] = time.perf_counter() - t_start
     metrics["timings"]["fps"] = len(state.frames) / max(metrics["timings"]["total_s"], 1e-9)
     metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if backend is not None and backend.stats:
+        _write_local_ba(out, backend.stats)
     _write_plots(out, cam_traj, gt, state, metrics)
     write_json(out / "metrics.json", metrics)
     try:
@@ -483,6 +485,24 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
             except Exception:
                 log.exception("map error picture failed")
     return res
+
+
+def _write_local_ba(out: Path, stats: list) -> None:
+    """local_ba.csv: what local BA did at each keyframe (backend.LocalBAStats), and its picture."""
+    from dataclasses import asdict
+
+    rows = [asdict(st) for st in stats]
+    cols = list(rows[0])
+    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
+                                for r in rows]
+    write_text_atomic(out / "local_ba.csv", "\n".join(lines) + "\n")
+    try:
+        from forestslam.plots import plot_local_ba
+
+        plot_local_ba(np.array([r["kf_id"] for r in rows]), np.array([r["time_ms"] for r in rows]),
+                      np.array([r["n_observations"] for r in rows]), out / "local_ba.png")
+    except Exception:
+        log.exception("local BA plot failed")
 
 
 def _write_plots(out: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, state: RunState,

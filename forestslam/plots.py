@@ -30,6 +30,7 @@ PLOT_FILES: dict[str, str] = {
     "loops.png": "Accepted loop closures",
     "map_topdown.png": "Map (top-down)",
     "map_error.png": "Map coloured by error against the ground-truth scan",
+    "local_ba.png": "Local bundle adjustment per keyframe: time and problem size",
 }
 _COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]
 _AXES = "xyz"
@@ -224,6 +225,29 @@ def write_standard_plots(out_dir: str | Path, rows: Sequence, *, loops: Sequence
         L = L @ T[:3, :3].T + T[:3, 3]
         written.append(plot_loops(r.detail.est, L, out / "loops.png", gt=gt))
     return written
+
+
+def plot_local_ba(kf_ids: np.ndarray, time_ms: np.ndarray, n_observations: np.ndarray, path: str | Path) -> Path:
+    """Local BA time per keyframe against the keyframe id, with the number of observation factors
+    in the window: the cost should follow the window, not the map."""
+    fig = _figure(8, 3.6)
+    ax = fig.add_subplot(111)
+    ax.plot(kf_ids, time_ms, ".", color=_COLORS[0], ms=4, label="local BA time")
+    if len(time_ms) >= 9:
+        k = 9
+        smooth = np.convolve(time_ms, np.ones(k) / k, mode="valid")
+        ax.plot(kf_ids[k // 2:len(kf_ids) - k // 2], smooth, "-", color=_COLORS[0], lw=1.5, label=f"running mean ({k})")
+    ax.set_xlabel("keyframe")
+    ax.set_ylabel("time per keyframe (ms)", color=_COLORS[0])
+    ax.set_ylim(bottom=0)
+    ax2 = ax.twinx()
+    ax2.plot(kf_ids, n_observations, "-", color=_COLORS[1], lw=1, alpha=0.8, label="observations in the window")
+    ax2.set_ylabel("observation factors in the window", color=_COLORS[1])
+    ax2.set_ylim(bottom=0)
+    lines = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
 
 
 def plot_run(out_dir: str | Path, trajectories: Mapping[str, Trajectory], gt: Trajectory | None, *,

@@ -47,6 +47,19 @@ def test_run_writes_every_output(run):
     assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
 
 
+def test_local_ba_is_written_per_keyframe(run):
+    out, metrics = run
+    lines = (out / "local_ba.csv").read_text().splitlines()
+    cols = lines[0].split(",")
+    rows = [dict(zip(cols, ln.split(","))) for ln in lines[1:]]
+    assert len(rows) == metrics["keyframes"] == metrics["backend"]["keyframes"]
+    assert [int(r["kf_id"]) for r in rows] == list(range(len(rows)))
+    assert all(float(r["time_ms"]) > 0 for r in rows)
+    assert sum(int(r["n_reobserved"]) for r in rows) > 0
+    assert (out / "local_ba.png").stat().st_size > 1000
+    assert "Local bundle adjustment per keyframe" in (out / "report.html").read_text()   # its caption
+
+
 def test_three_trajectories_are_evaluated_and_accurate(run):
     out, metrics = run
     trajs = metrics["trajectories"]
