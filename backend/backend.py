@@ -86,9 +86,8 @@ class Backend:
         return stats
 
     def _associate(self, kf: Keyframe) -> tuple[int, int]:
-        """Re-observe the previous keyframe's landmarks through `matches_prev`, then older keyframes'
-        through `matches_older`; new landmarks from the remaining valid stereo points. Returns
-        (re-observations, new landmarks)."""
+        """Re-observe the previous keyframe's landmarks through `matches_prev`; new landmarks from
+        the remaining valid stereo points. Returns (re-observations, new landmarks)."""
         cfg = self.cfg
         uv = np.asarray(kf.features.keypoints_uv, dtype=float).reshape(-1, 2)
         n = len(uv)
@@ -101,13 +100,10 @@ class Backend:
         finite_uv = np.isfinite(uv).all(1)
         used = np.zeros(n, bool)
         n_reobs = 0
-        # the previous keyframe first, then older ones for the chains that broke there
-        sources = [(kf.prev_kf_id, kf.matches_prev)] + list(kf.matches_older)
-        for ref_id, m in sources:
-            if m is None or not len(m) or ref_id not in self._poses:
-                continue
+        m = kf.matches_prev
+        if m is not None and len(m) and kf.prev_kf_id in self._poses:
             for i0, i1 in zip(np.asarray(m.idx0).tolist(), np.asarray(m.idx1).tolist()):
-                lm = self.tracks.landmark_of(ref_id, i0)
+                lm = self.tracks.landmark_of(kf.prev_kf_id, i0)
                 if lm is None or used[i1] or not finite_uv[i1]:
                     continue
                 if stereo_ok[i1]:
@@ -116,7 +112,7 @@ class Backend:
                     obs = Observation(kf.id, i1, uv[i1, 0], math.nan, uv[i1, 1])
                 else:
                     continue
-                if self.tracks.add_observation(lm, obs):   # False when kf already observes lm
+                if self.tracks.add_observation(lm, obs):
                     used[i1] = True
                     n_reobs += 1
         new = np.flatnonzero(stereo_ok & finite_uv & ~used)

@@ -64,8 +64,6 @@ class OdometryConfig(_Strict):
     # a new keyframe's matches to the previous keyframe that reach the back end: PnP inliers plus
     # the matches within this many pixels of the tracked pose (0 = PnP inliers only)
     kf_assoc_gate_px: float = Field(3.0, ge=0)
-    # ... and matches to this many keyframes before the previous one, within the same gate (0 = none)
-    kf_assoc_older: int = Field(1, ge=0)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
     kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had

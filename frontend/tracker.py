@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import cv2
@@ -146,7 +145,6 @@ class Tracker(FrameSkipper):
         self.stereo = StereoMatcher(stereo_cfg, camera)
         self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
         self._kf: Keyframe | None = None
-        self._kf_recent: deque[Keyframe] = deque(maxlen=max(1, odo_cfg.kf_assoc_older))  # before self._kf
         self._kf_best_inliers = 0
         self._last: _Frame | None = None
         self._velocity: tuple[np.ndarray, float] | None = None    # (T_prev_cur, dt) of the last tracked step
@@ -234,8 +232,7 @@ class Tracker(FrameSkipper):
         self._last = cur
         if new_kf:
             assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
-            older = self._older_matches(cur, timings)
-            k = self._make_keyframe(cur, kf, assoc, T_kf_c, older)
+            k = self._make_keyframe(cur, kf, assoc, T_kf_c)
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
                                ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
         return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
@@ -292,7 +289,6 @@ class Tracker(FrameSkipper):
                                ref_kf_id=kf.id, T_kf_c=inv_T(kf.T_w_c) @ T_w_c, disparity=disparity)
         self._n_bridged = 0
         k = self._make_keyframe(cur, kf, Matches.empty(), inv_T(kf.T_w_c) @ T_w_c)
-        self._kf_recent.clear()                      # the motion-model pose is no gate for old matches
         log.warning("frame %d: lost after %d bridged frames; keyframe renewed (keyframe %d at the motion-model pose)",
                     cur.index, self.cfg.max_bridged_frames, k.id)
         return FrameResult(cur.index, cur.stamp, T_w_c.copy(), False, "lost", att.n_matches, att.n_inliers,
@@ -341,47 +337,25 @@ class Tracker(FrameSkipper):
         where the keyframe's keypoint has no depth). PnP's 1 px inliers alone would give bundle
         adjustment only what PnP already fitted; the wider gate lets it weigh more observations
         (its own chi-square test removes the bad ones)."""
+        gate = self.cfg.kf_assoc_gate_px
         m = att.all_matches
-        if self.cfg.kf_assoc_gate_px <= 0 or not len(m):
+        if gate <= 0 or not len(m):
             return att.inlier_matches
-        keep = self._agrees_with_pose(kf, cur, m, T_kf_c)
+        T_c_kf = inv_T(T_kf_c)
+        uv0 = kf.features.keypoints_uv[m.idx0].astype(float)
+        uv1 = cur.features.keypoints_uv[m.idx1].astype(float)
+        valid = np.asarray(kf.stereo.valid, bool)[m.idx0]
+        err = np.full(len(m), np.inf)
+        if valid.any():
+            err[valid] = reprojection_errors(T_c_kf, kf.stereo.points_c[m.idx0[valid]], uv1[valid], self.K)
+        mono = ~valid
+        if mono.any():
+            err[mono] = _sampson_px(T_c_kf, uv0[mono], uv1[mono], self.K)
+        keep = err <= gate
         inl = set(zip(att.inlier_matches.idx0.tolist(), att.inlier_matches.idx1.tolist()))
         if inl:                                      # the PnP inliers always stay
             keep |= np.array([(a, b) in inl for a, b in zip(m.idx0.tolist(), m.idx1.tolist())])
         return m.select(keep)
-
-    def _agrees_with_pose(self, ref: Keyframe, cur: _Frame, m: Matches, T_ref_c: np.ndarray) -> np.ndarray:
-        """(len(m),) bool: matches (idx0 in `ref`, idx1 in `cur`) within `kf_assoc_gate_px` of the
-        pose T_ref_c, by reprojection of ref's stereo point or, without depth, the Sampson distance."""
-        T_c_ref = inv_T(T_ref_c)
-        uv0 = ref.features.keypoints_uv[m.idx0].astype(float)
-        uv1 = cur.features.keypoints_uv[m.idx1].astype(float)
-        valid = np.asarray(ref.stereo.valid, bool)[m.idx0]
-        err = np.full(len(m), np.inf)
-        if valid.any():
-            err[valid] = reprojection_errors(T_c_ref, ref.stereo.points_c[m.idx0[valid]], uv1[valid], self.K)
-        if (~valid).any():
-            err[~valid] = _sampson_px(T_c_ref, uv0[~valid], uv1[~valid], self.K)
-        return err <= self.cfg.kf_assoc_gate_px
-
-    def _older_matches(self, cur: _Frame, timings: dict[str, float]) -> list[tuple[int, Matches]]:
-        """Matches of a new keyframe to the `kf_assoc_older` keyframes before the previous one, gated
-        by the tracked pose: landmarks whose chain through the previous keyframe broke (a keypoint
-        not detected or not matched there) are observed again."""
-        if self.cfg.kf_assoc_older <= 0 or self.cfg.kf_assoc_gate_px <= 0 or not len(cur.features):
-            return []
-        t0 = time.perf_counter()
-        out = []
-        for old in self._kf_recent:
-            if not len(old.features):
-                continue
-            m = self.fe.match(old.features, cur.features)
-            if len(m):
-                m = m.select(self._agrees_with_pose(old, cur, m, inv_T(old.T_w_c) @ cur.T_w_c))
-            if len(m):
-                out.append((old.id, m))
-        timings["match_older"] = (time.perf_counter() - t0) * 1e3
-        return out
 
     def _wants_keyframe(self, cur: _Frame, T_kf_c: np.ndarray, n_inliers: int, parallax_px: float) -> bool:
         c = self.cfg
@@ -407,17 +381,12 @@ class Tracker(FrameSkipper):
         return bool(reasons)
 
     def _make_keyframe(self, cur: _Frame, prev: Keyframe | None, matches_prev: Matches | None,
-                       T_prev_c: np.ndarray | None, matches_older: list[tuple[int, Matches]] | None = None) -> Keyframe:
+                       T_prev_c: np.ndarray | None) -> Keyframe:
         kf = Keyframe(self._next_kf_id, cur.index, cur.stamp, cur.T_w_c.copy(), cur.features, cur.stereo,
                       prev_kf_id=None if prev is None else prev.id, matches_prev=matches_prev,
-                      T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail,
-                      matches_older=list(matches_older or []))
+                      T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail)
         self._next_kf_id += 1
         self.stats["keyframes"] += 1
-        if prev is not None and self.cfg.kf_assoc_older > 0:
-            self._kf_recent.append(prev)
-        elif prev is None:
-            self._kf_recent.clear()
         self._kf = kf
         self._kf_best_inliers = 0
         return kf

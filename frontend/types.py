@@ -116,8 +116,7 @@ class Keyframe:
     `features` are the left-image features (rectified), `stereo` their stereo depth.
     `T_w_c` is the front-end (odometry) pose of the left camera.
     `prev_kf_id` / `matches_prev` associate keypoints of the previous keyframe (idx0) with
-    this one's (idx1); `T_prev_c` is the front-end relative pose from the previous keyframe;
-    `matches_older` holds (keyframe id, matches) to keyframes before the previous one.
+    this one's (idx1); `T_prev_c` is the front-end relative pose from the previous keyframe.
     `thumbnail` is a small grey image (for place recognition and pictures only).
     """
 
@@ -132,7 +131,6 @@ class Keyframe:
     T_prev_c: np.ndarray | None = None
     cloud: DenseCloud | None = None
     thumbnail: np.ndarray | None = None
-    matches_older: list[tuple[int, Matches]] = field(default_factory=list)
 
 
 @dataclass

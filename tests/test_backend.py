@@ -15,7 +15,6 @@ from backend.graph import FactorModels, observation_chi2
 from backend.simulate import default_camera, forward_trajectory, landmarks_ahead, make_sequence, perturb
 from backend.tracks import Observation, Tracks
 from frontend.geometry import inv_T, make_T, pose_error, transform_points
-from frontend.types import Matches
 
 CAM = default_camera()
 
@@ -272,40 +271,3 @@ def test_metrics_and_api_errors():
         be.add_keyframe(seq.keyframes[0])
     T = be.frame_pose(2, make_T(np.eye(3), [0.0, 0.0, 0.1]))
     np.testing.assert_allclose(T, be.keyframe_poses()[2] @ make_T(np.eye(3), [0.0, 0.0, 0.1]))
-
-
-def test_a_chain_broken_at_the_previous_keyframe_continues_through_an_older_one():
-    rng, poses, pts, _ = _scene()
-    seq = make_sequence(poses, pts, CAM, rng)
-    k = 6
-    kf, prev = seq.keyframes[k], seq.keyframes[k - 1]
-    ids_k, ids_prev, ids_old = seq.landmark_ids[k], seq.landmark_ids[k - 1], seq.landmark_ids[k - 2]
-    m = kf.matches_prev
-    broken = ids_k[m.idx1] % 2 == 0                       # half the chains miss keyframe k-1 -> k
-    kf.matches_prev = m.select(~broken)
-    pos_old = {int(p): i for i, p in enumerate(ids_old)}
-    pairs = np.array([(pos_old[int(p)], i) for i, p in enumerate(ids_k) if int(p) in pos_old]).reshape(-1, 2)
-    older = Matches(pairs[:, 0], pairs[:, 1], np.ones(len(pairs), np.float32))
-
-    be_without, _ = _run(seq, global_opt=False)
-    kf.matches_older = [(k - 2, older)]
-    be_with, _ = _run(seq, global_opt=False)
-
-    def same_as_old(be):
-        """Broken-chain keypoints of keyframe k that observe the landmark keyframe k-2 observes."""
-        n = 0
-        for i in m.idx1[broken].tolist():
-            j = pos_old.get(int(ids_k[i]))
-            if j is not None and be.tracks.landmark_of(k, i) is not None:
-                n += be.tracks.landmark_of(k, i) == be.tracks.landmark_of(k - 2, j)
-        return n
-
-    n_broken_seen_before = sum(int(ids_k[i]) in pos_old for i in m.idx1[broken].tolist())
-    assert n_broken_seen_before > 30
-    assert same_as_old(be_without) == 0                   # without older matches they start new tracks
-    assert same_as_old(be_with) == n_broken_seen_before   # with them every broken chain continues
-    ids, _ = be_with.landmarks()
-    for lm in ids.tolist():                              # and one landmark is still one true point
-        obs = be_with.tracks.observations(lm)
-        assert len({int(seq.landmark_ids[kk][o.kp_index]) for kk, o in obs.items()}) == 1
-    assert be_with.metrics()["landmarks"] < be_without.metrics()["landmarks"]

@@ -326,31 +326,3 @@ def test_sampson_distance_measures_the_epipolar_error():
     assert np.all(d > 2.0 / np.sqrt(2) - 0.05) and np.all(d < 2.0 + 1e-6)
     d_along = _sampson_px(T_c_ref, uv0, uv1 + 2.0 * normal[:, ::-1] * [1, -1], K)   # along the line
     assert np.all(d_along < 0.05)
-
-
-@pytest.mark.parametrize("older", [0, 2])
-def test_new_keyframes_are_matched_to_older_keyframes_within_the_gate(sequence, older):
-    frames, _ = sequence
-    cfg = OdometryConfig(kf_assoc_older=older, kf_max_translation_m=0.3)   # a keyframe every other frame
-    results = _run(Tracker(CountingFrontend(), CAM, StereoConfig(), cfg), frames)
-    kfs = [r.keyframe for r in results if r.keyframe is not None]
-    assert len(kfs) >= 5
-    by_id = {k.id: k for k in kfs}
-    n_older = 0
-    for k in kfs:
-        ids = [i for i, _ in k.matches_older]
-        if older == 0:
-            assert ids == []
-            continue
-        assert ids == list(range(max(0, k.id - 1 - older), max(0, k.id - 1)))   # the ones before prev
-        for i, m in k.matches_older:
-            old = by_id[i]
-            assert len(m) > 0 and len(set(m.idx1.tolist())) == len(m)
-            T_c_old = inv_T(k.T_w_c) @ old.T_w_c
-            uv1 = k.features.keypoints_uv[m.idx1].astype(float)
-            v = old.stereo.valid[m.idx0]
-            err = reprojection_errors(T_c_old, old.stereo.points_c[m.idx0[v]], uv1[v], CAM.K)
-            assert np.all(err <= cfg.kf_assoc_gate_px + 1e-6)
-            n_older += len(m)
-    if older:
-        assert n_older > 100
