@@ -48,7 +48,7 @@ class StereoConfig(_Strict):
     min_texture: float = 1.5                # SGBM: invalid where the grey std in the block is below this (0 = off)
     pad_left: bool = True                   # SGBM: pad the images on the left so the left border gets disparities
     subpixel_max_spread_px: float = 1.0     # SGBM at keypoints: max spread of the 4 disparities interpolated
-    refine_subpixel: bool = False           # SGBM at keypoints: refine the disparity by 1-D Lucas-Kanade
+    refine_subpixel: bool = True            # SGBM at keypoints: refine the disparity by 1-D Lucas-Kanade
     refine_window_px: int = Field(11, ge=3) # Lucas-Kanade window (odd)
 
 

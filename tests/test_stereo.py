@@ -126,7 +126,7 @@ def test_lucas_kanade_refinement_brings_keypoint_disparities_closer_to_the_truth
     uv = np.column_stack([us[pick] + 110 + rng.uniform(0, 1, 400), vs[pick] + 10 + rng.uniform(0, 1, 400)])
     feats = _feat(uv)
     gt = CAM.fx * CAM.baseline / depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
-    plain = StereoMatcher(StereoConfig(), CAM)
+    plain = StereoMatcher(StereoConfig(refine_subpixel=False), CAM)
     refined = StereoMatcher(StereoConfig(refine_subpixel=True), CAM)
     disp = plain.compute_disparity(frame.left, frame.right)
     a = plain.points_from_disparity(feats, disp, frame.left, frame.right)     # refinement off: images ignored

@@ -49,7 +49,7 @@ def main() -> None:
                               T_left_right, default_calibration(0.5).T_body_cam.copy())
     world = ForestWorld(max(a.frames) + 1, "loop", seed=a.seed, scale=0.5, calibration=calib)
     cam = StereoCamera(320.0, 320.0, 239.5, 149.5, 0.25, 480, 300)
-    sm = StereoMatcher(StereoConfig(), cam)
+    sm = StereoMatcher(StereoConfig(refine_subpixel=False), cam)
     refined = StereoMatcher(StereoConfig(refine_subpixel=True), cam)
     for i in a.frames:
         left, right = world.render(i)
