@@ -20,6 +20,9 @@ on the same files:
   monocular trajectory has no metric scale;
 - ATE: `metrics.APE(translation_part)` after `est.align(gt, correct_scale=mono)`.
 
+Besides the leaderboard's consecutive segments, `rpe_all_pairs_median_pct` is the median of the
+same error over all pose pairs `segment_m` apart (`evo_rpe ... --all_pairs`, `--delta_tol 0.1`).
+
 Statistics come from `get_all_statistics()`. A trajectory too short for one segment (or with too
 few matched poses) gets `None` metrics and a `reason`.
 """
@@ -91,6 +94,10 @@ class TrajectoryMetrics:
     rpe_mean_pct: float | None = None
     rpe_rmse_pct: float | None = None
     rpe_n_segments: int = 0
+    # the same error over all pose pairs `segment_m` apart (evo_rpe --all_pairs): on short paths,
+    # where the leaderboard median rests on a handful of segments, a steadier number
+    rpe_all_pairs_median_pct: float | None = None
+    rpe_all_pairs_n: int = 0
     ate_rmse_m: float | None = None
     ate_mean_m: float | None = None
     ate_median_m: float | None = None
@@ -194,6 +201,13 @@ def evaluate(est: Trajectory, gt: Trajectory, *, segment_m: float, mono: bool = 
             all_pairs = filter_pairs_by_path(est_r.poses_se3, float(segment_m), float(segment_m) * REL_DELTA_TOL)
             kept = set(ids)
             pairs = np.array([p for p in all_pairs if p[1] in kept], dtype=int).reshape(-1, 2)
+            rpe_all = metrics.RPE(metrics.PoseRelation.point_distance_error_ratio, delta=float(segment_m),
+                                  delta_unit=metrics.Unit.meters, rel_delta_tol=REL_DELTA_TOL,
+                                  all_pairs=True, pairs_from_reference=False)
+            rpe_all.process_data((gt_s, est_r))
+            if len(rpe_all.error):
+                m.rpe_all_pairs_median_pct = float(np.median(rpe_all.error))
+                m.rpe_all_pairs_n = int(len(rpe_all.error))
         except EvoException as e:
             est_len = float(est_r.path_length)
             reasons.append(f"too short for one {segment_m:g} m RPE segment "
@@ -233,6 +247,7 @@ _COLUMNS = [  # (header, key, format)
     ("RPE mean %", "rpe_mean_pct", "{:.3f}"),
     ("RPE RMSE %", "rpe_rmse_pct", "{:.3f}"),
     ("segments", "rpe_n_segments", "{}"),
+    ("RPE median % all pairs", "rpe_all_pairs_median_pct", "{:.3f}"),
     ("ATE RMSE m", "ate_rmse_m", "{:.3f}"),
     ("ATE mean m", "ate_mean_m", "{:.3f}"),
     ("ATE median m", "ate_median_m", "{:.3f}"),

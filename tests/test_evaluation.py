@@ -117,6 +117,12 @@ def test_stereo_rpe_and_ate_equal_evo_cli(files):
     assert m.rpe_median_pct > 1.0 and m.ate_rmse_m > 0.1
     assert m.n_matched == len(est)              # every estimate pose found its ground truth
     assert m.detail.rpe_pairs.shape == (m.rpe_n_segments, 2)
+    # the all-pairs median equals evo_rpe --all_pairs and rests on many more pairs
+    rpe_all = _run_evo(tmp, [_evo_bin("evo_rpe"), "tum", str(tmp / "gt.tum"), str(tmp / "est.tum"),
+                             "--pose_relation", "point_distance_error_ratio", "--delta", "20", "--delta_unit", "m",
+                             "--all_pairs"], "rpe_all.zip")
+    assert _rel(m.rpe_all_pairs_median_pct, rpe_all.stats["median"]) < 1e-9
+    assert m.rpe_all_pairs_n == len(rpe_all.np_arrays["error_array"]) > 10 * m.rpe_n_segments
 
 
 def test_mono_sim3_equals_evo_cli(files):

@@ -52,8 +52,8 @@ def _fmt(v: Any, nd: int = 3) -> str:
 def summary_table(metrics: dict[str, Any]) -> str:
     """Markdown table, one row per trajectory (odometry-only, BA-only, full SLAM)."""
     labels = {"odometry": "odometry only (baseline)", "ba": "BA only", "slam": "full SLAM (BA + loops)"}
-    rows = ["| trajectory | median RPE % | mean RPE % | ATE RMSE m | ATE % of path |",
-            "| --- | --- | --- | --- | --- |"]
+    rows = ["| trajectory | median RPE % | mean RPE % | median RPE % all pairs | ATE RMSE m | ATE % of path |",
+            "| --- | --- | --- | --- | --- | --- |"]
     trajs = metrics.get("trajectories") or {}
     for name in ("odometry", "ba", "slam"):
         m = trajs.get(name)
@@ -63,7 +63,7 @@ def summary_table(metrics: dict[str, Any]) -> str:
         length = m.get("path_length_m") or 0.0
         pct = 100.0 * ate / length if (ate is not None and length) else None
         rows.append(f"| {labels[name]} | {_fmt(m.get('rpe_median_pct'))} | {_fmt(m.get('rpe_mean_pct'))} | "
-                    f"{_fmt(ate, 4)} | {_fmt(pct)} |")
+                    f"{_fmt(m.get('rpe_all_pairs_median_pct'))} | {_fmt(ate, 4)} | {_fmt(pct)} |")
     return "\n".join(rows)
 
 
