@@ -333,8 +333,9 @@ class Tracker(FrameSkipper):
     def _association_matches(self, kf: Keyframe, cur: _Frame, att: _Attempt, T_kf_c: np.ndarray) -> Matches:
         """The matches a new keyframe hands to the back end for data association: the PnP inliers
         plus every other match that agrees with the tracked pose within `kf_assoc_gate_px`
-        (reprojection of the keyframe's stereo point, or the Sampson distance to the epipolar line
-        where the keyframe's keypoint has no depth). PnP's 1 px inliers alone would give bundle
+        (reprojection of the keyframe's stereo point, or, where the keyframe's keypoint has no
+        depth, the Sampson distance: the first-order estimate of the smallest correction of both
+        points onto the epipolar geometry). PnP's 1 px inliers alone would give bundle
         adjustment only what PnP already fitted; the wider gate lets it weigh more observations
         (its own chi-square test removes the bad ones)."""
         gate = self.cfg.kf_assoc_gate_px
