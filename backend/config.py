@@ -14,9 +14,6 @@ class BackendConfig(BaseModel):
     # --- local bundle adjustment (ORB-SLAM3 LocalMapping style) ---
     window_size: int = Field(10, ge=2)          # local BA: last N keyframes
     pixel_sigma: float = Field(1.0, gt=0)       # stereo observation noise (px)
-    # > 0: uR is uL minus a disparity measured to this many pixels (noise shared by uL and uR, a
-    # full 3x3 covariance); 0: uL, uR, v independent with pixel_sigma each
-    disparity_sigma: float = Field(0.0, ge=0)
     huber_k: float = Field(1.345, gt=0)         # robust kernel on stereo factors (in sigmas)
     chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %
     chi2_threshold_mono: float = 5.991          # monocular observation outlier test, 2 dof, 95 %

@@ -44,16 +44,6 @@ class Between:
         return gtsam.BetweenFactorPose3(X(self.a), X(self.b), gtsam.Pose3(self.T_a_b), self.noise)
 
 
-def stereo_covariance(cfg: BackendConfig) -> np.ndarray:
-    """(3,3) covariance of a stereo measurement (uL, uR, v). With `disparity_sigma` > 0 the right
-    position is the left one minus a disparity: uL and uR share the keypoint's noise
-    (pixel_sigma) and uR adds the disparity's; otherwise the three are independent."""
-    s2, d2 = cfg.pixel_sigma ** 2, cfg.disparity_sigma ** 2
-    if cfg.disparity_sigma <= 0:
-        return np.diag([s2, s2, s2])
-    return np.array([[s2, s2, 0.0], [s2, s2 + d2, 0.0], [0.0, 0.0, s2]])
-
-
 class FactorModels:
     """One calibration and one noise model per factor kind, declared once."""
 
@@ -63,7 +53,7 @@ class FactorModels:
         self.K_stereo = gtsam.Cal3_S2Stereo(camera.fx, camera.fy, 0.0, camera.cx, camera.cy, camera.baseline)
         self.K_mono = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
         huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
-        self.stereo = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(stereo_covariance(cfg)))
+        self.stereo = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.pixel_sigma))
         self.mono = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma))
         self.fixed = gtsam.noiseModel.Isotropic.Sigma(6, cfg.fixed_sigma)
         self.odometry = gtsam.noiseModel.Diagonal.Sigmas(
@@ -151,12 +141,9 @@ def run_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iteratio
 
 
 def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[int, np.ndarray],
-                     obs: list[tuple[int, int]], camera: StereoCamera, sigma: float,
-                     disparity_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                     obs: list[tuple[int, int]], camera: StereoCamera, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """Squared whitened reprojection error (non-robust) of each (landmark, kf) observation, and
-    whether it is a stereo observation. A point at or behind the camera gets chi2 = inf. With
-    `disparity_sigma` > 0, the stereo error is whitened as in `stereo_covariance`: the left error
-    in sigma, the disparity error (left minus right) in disparity_sigma."""
+    whether it is a stereo observation. A point at or behind the camera gets chi2 = inf."""
     n = len(obs)
     if n == 0:
         return np.zeros(0), np.zeros(0, bool)
@@ -178,11 +165,7 @@ def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[
         v = camera.fy * p_c[:, 1] / z + camera.cy
         uR = uL - camera.fx * camera.baseline / z
     stereo = ~np.isnan(meas[:, 1])
-    eL, eR, ev = uL - meas[:, 0], np.where(stereo, uR - meas[:, 1], 0.0), v - meas[:, 2]
-    if disparity_sigma > 0:
-        ed = np.where(stereo, eL - eR, 0.0)
-        chi2 = (eL / sigma) ** 2 + (ed / disparity_sigma) ** 2 + (ev / sigma) ** 2
-    else:
-        chi2 = (eL / sigma) ** 2 + (eR / sigma) ** 2 + (ev / sigma) ** 2
+    e = np.stack([uL - meas[:, 0], np.where(stereo, uR - meas[:, 1], 0.0), v - meas[:, 2]], axis=1) / sigma
+    chi2 = np.sum(e * e, axis=1)
     chi2[~(z > 0)] = np.inf
     return chi2, stereo

@@ -53,17 +53,16 @@ def test_gtsam_stereo_camera_uses_T_w_c_and_opencv_frame():
     assert sp.v() == pytest.approx(CAM.fy * p_c[1] / p_c[2] + CAM.cy, abs=1e-9)
 
 
-@pytest.mark.parametrize("disparity_sigma", [0.0, 0.2])
-def test_observation_chi2_is_the_whitened_error_of_the_stereo_and_projection_factors(disparity_sigma):
+def test_observation_chi2_is_the_whitened_error_of_the_stereo_and_projection_factors():
     T_w_c = make_T(Rotation.from_euler("y", 7, degrees=True).as_matrix(), [0.2, 0.1, -0.3])
     p_w = transform_points(T_w_c, [0.5, 0.2, 5.0])[0]
     tracks = Tracks()
-    cfg = BackendConfig(pixel_sigma=0.7, disparity_sigma=disparity_sigma)
+    cfg = BackendConfig(pixel_sigma=0.7)
     models = FactorModels(cfg, CAM)
     lm_s = tracks.new_landmark(p_w, Observation(0, 0, 300.0, 280.0, 170.0))       # stereo, off by pixels
     lm_m = tracks.new_landmark(p_w + 0.1, Observation(0, 1, 310.0, math.nan, 160.0))  # monocular
     chi2, stereo = observation_chi2(tracks, {0: T_w_c}, {lm_s: p_w, lm_m: p_w + 0.1}, [(lm_s, 0), (lm_m, 0)],
-                                    CAM, cfg.pixel_sigma, cfg.disparity_sigma)
+                                    CAM, cfg.pixel_sigma)
     assert stereo.tolist() == [True, False]
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose3(T_w_c))
@@ -71,10 +70,8 @@ def test_observation_chi2_is_the_whitened_error_of_the_stereo_and_projection_fac
     v.insert(L(lm_m), p_w + 0.1)
     for r, lm in enumerate((lm_s, lm_m)):
         f = models.observation_factor(tracks.observations(lm)[0], lm)
-        white = f.noiseModel().noise().whiten(f.unwhitenedError(v))     # the factor's own model
+        white = f.unwhitenedError(v) / cfg.pixel_sigma
         assert chi2[r] == pytest.approx(float(white @ white), rel=1e-9)
-        if r == 1 or disparity_sigma == 0:
-            assert chi2[r] == pytest.approx(float(np.sum((f.unwhitenedError(v) / cfg.pixel_sigma) ** 2)), rel=1e-9)
         assert chi2[r] > 1.0
 
 
@@ -98,12 +95,11 @@ def test_landmarks_persist_across_keyframes_and_sit_at_the_true_points():
     assert be.metrics()["observations"] == sum(len(tr.observations(lm)) for lm in ids.tolist())
 
 
-@pytest.mark.parametrize("disparity_sigma", [0.0, 0.2])
-def test_local_ba_and_global_optimisation_recover_true_poses_from_perturbed_odometry(disparity_sigma):
+def test_local_ba_and_global_optimisation_recover_true_poses_from_perturbed_odometry():
     rng, poses, pts, fe = _scene()
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
     assert _max_errors(poses, fe)[0] > 0.09               # the start really is off
-    be, stats = _run(seq, BackendConfig(disparity_sigma=disparity_sigma), global_opt=False)
+    be, stats = _run(seq, global_opt=False)
     assert all(isinstance(s, LocalBAStats) and s.ok for s in stats)
     assert stats[-1].n_keyframes_window == BackendConfig().window_size and stats[-1].n_fixed >= 1
     d, a = _max_errors(poses, be.keyframe_poses())        # local BA alone
