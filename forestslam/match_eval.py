@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from frontend.geometry import inv_T, rotation_angle_deg, skew
+from frontend.geometry import fundamental_from_pose, inv_T, rotation_angle_deg
 from frontend.types import Features, Matches
 
 log = logging.getLogger(__name__)
@@ -41,15 +41,6 @@ DEFAULT_MIN_TRANSLATION_M = 0.01
 
 
 # -- core geometry -----------------------------------------------------------------------------
-
-def fundamental_from_pose(K0: np.ndarray, K1: np.ndarray, T_c1_c0: np.ndarray) -> np.ndarray:
-    """F with x1^T F x0 = 0 for pixels x0 in camera 0 and x1 in camera 1 (T_c1_c0 maps c0 -> c1)."""
-    R, t = T_c1_c0[:3, :3], T_c1_c0[:3, 3]
-    E = skew(t) @ R
-    F = np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
-    n = np.linalg.norm(F)
-    return F / n if n > 0 else F
-
 
 def epipolar_errors(F: np.ndarray, uv0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
     """Symmetric epipolar error (pixels) of each correspondence: mean of the distance of x1 to the

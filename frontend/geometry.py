@@ -94,3 +94,12 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray
 def skew(v: np.ndarray) -> np.ndarray:
     x, y, z = np.asarray(v, dtype=float).reshape(3)
     return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+
+
+def fundamental_from_pose(K0: np.ndarray, K1: np.ndarray, T_c1_c0: np.ndarray) -> np.ndarray:
+    """F with x1^T F x0 = 0 for pixels x0 in camera 0 and x1 in camera 1 (T_c1_c0 maps c0 -> c1)."""
+    R, t = T_c1_c0[:3, :3], T_c1_c0[:3, 3]
+    E = skew(t) @ R
+    F = np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
+    n = np.linalg.norm(F)
+    return F / n if n > 0 else F

@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
 from frontend.degrade import apply_degradation
-from frontend.geometry import inv_T, make_T, rotation_angle_deg
+from frontend.geometry import fundamental_from_pose, inv_T, make_T, rotation_angle_deg
 from frontend.pnp import reprojection_errors, solve_pnp
 from frontend.stereo import StereoMatcher
 from frontend.types import Features, FrameResult, Keyframe, Matches, StereoCamera, StereoFrame, StereoPoints
@@ -98,10 +98,7 @@ class _Frame:
 
 def _sampson_px(T_c_ref: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(N,) Sampson distance in pixels of pixel pairs to the epipolar geometry of T_c_ref."""
-    R, t = T_c_ref[:3, :3], T_c_ref[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    Kinv = np.linalg.inv(K)
-    F = Kinv.T @ tx @ R @ Kinv
+    F = fundamental_from_pose(K, K, T_c_ref)     # its scale cancels in the ratio below
     x0 = np.column_stack([uv_ref, np.ones(len(uv_ref))])
     x1 = np.column_stack([uv_cur, np.ones(len(uv_cur))])
     Fx0 = x0 @ F.T

@@ -13,7 +13,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from planar_scene import forest_like_scene, small_camera, trajectory  # noqa: E402
 
 from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
-from frontend.geometry import inv_T, pose_error
+from frontend.geometry import fundamental_from_pose, inv_T, pose_error, project, transform_points
 from frontend.mono import MonoTracker
 from frontend.pnp import reprojection_errors
 from frontend.tracker import Tracker, _sampson_px
@@ -300,11 +300,6 @@ def test_mono_standing_still_is_no_step_and_no_failure(near_sequence):
     assert results[4].keyframe.prev_kf_id == results[2].keyframe.id
 
 
-def reprojection_uv(T_c_w, P, K):
-    p = P @ T_c_w[:3, :3].T + T_c_w[:3, 3]
-    return np.column_stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]])
-
-
 def test_sampson_distance_measures_the_epipolar_error():
     rng = np.random.default_rng(3)
     K = CAM.K
@@ -312,14 +307,12 @@ def test_sampson_distance_measures_the_epipolar_error():
     T_c_ref[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0]
     T_c_ref[:3, 3] = [0.3, -0.05, 0.4]
     P = np.column_stack([rng.uniform(-3, 3, 50), rng.uniform(-2, 2, 50), rng.uniform(4, 15, 50)])
-    uv0 = reprojection_uv(np.eye(4), P, K)
-    uv1 = reprojection_uv(T_c_ref, P, K)
+    uv0 = project(K, P)
+    uv1 = project(K, transform_points(T_c_ref, P))
     assert np.all(_sampson_px(T_c_ref, uv0, uv1, K) < 1e-6)      # exact correspondences
     # move each current point 2 px across its epipolar line: the Sampson distance, a first-order
     # estimate of the smallest correction of both points, lies between 2/sqrt(2) and 2 px
-    R, t = T_c_ref[:3, :3], T_c_ref[:3, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    F = fundamental_from_pose(K, K, T_c_ref)
     lines = np.column_stack([uv0, np.ones(len(uv0))]) @ F.T
     normal = lines[:, :2] / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
     d = _sampson_px(T_c_ref, uv0, uv1 + 2.0 * normal, K)
