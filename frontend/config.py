@@ -64,6 +64,13 @@ class OdometryConfig(_Strict):
     # a new keyframe's matches to the previous keyframe that reach the back end: PnP inliers plus
     # the matches within this many pixels of the tracked pose (0 = PnP inliers only)
     kf_assoc_gate_px: float = Field(3.0, ge=0)
+    # refine each matched keypoint of the current frame by Lucas-Kanade tracking of the reference
+    # keypoint's patch (the detector's own position drifts with the viewpoint: a measured 0.2 %
+    # short translation even with exact depth; see tools/track_bias.py); a new keyframe keeps the
+    # refined positions of its associated keypoints, so a landmark's observations follow one patch
+    refine_tracks: bool = True
+    track_refine_window_px: int = Field(11, ge=3)   # Lucas-Kanade window (odd)
+    track_refine_max_px: float = Field(2.0, gt=0)   # a refinement moving the keypoint further is discarded
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
     kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had

@@ -20,7 +20,7 @@ from frontend.types import Features, Matches, StereoCamera, StereoPoints
 log = logging.getLogger(__name__)
 
 
-def _grey(image: np.ndarray) -> np.ndarray:
+def grey_image(image: np.ndarray) -> np.ndarray:
     if image.ndim == 2:
         return image
     if image.ndim == 3 and image.shape[2] == 1:
@@ -72,7 +72,7 @@ class StereoMatcher:
         SGBM only propagates its neighbours' disparities.
         With `pad_left`, both images are padded on the left by num_disparities columns so
         that the left border (which SGBM never matches) gets disparities too."""
-        gl, gr = _grey(left), _grey(right)
+        gl, gr = grey_image(left), grey_image(right)
         if gl.shape != gr.shape:
             raise ValueError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
         pad = self.cfg.num_disparities + self.cfg.min_disparity if self.cfg.pad_left else 0
@@ -85,7 +85,7 @@ class StereoMatcher:
         disp = raw.astype(np.float32) / 16.0
         invalid = (raw <= self.cfg.min_disparity * 16) | (disp < self.d_min) | (disp > self.d_max)
         if self.cfg.min_texture > 0:
-            invalid |= local_std(_grey(left), self.cfg.block_size) < self.cfg.min_texture
+            invalid |= local_std(grey_image(left), self.cfg.block_size) < self.cfg.min_texture
         if pad > 0:
             # a left-border pixel can only match inside the right image: d <= u
             u = np.arange(disp.shape[1], dtype=np.float32)[None, :]
@@ -133,7 +133,7 @@ class StereoMatcher:
         sel = idx[ok]
         d = d[ok]
         if self.cfg.refine_subpixel and left is not None and right is not None and sel.size:
-            d = self._refine(_grey(left), _grey(right), uv[sel], d)
+            d = self._refine(grey_image(left), grey_image(right), uv[sel], d)
             keep = np.isfinite(d) & (d >= self.d_min) & (d <= self.d_max)
             sel, d = sel[keep], d[keep]
         self._fill(out, sel, uv[sel], d, uv[sel, 1])

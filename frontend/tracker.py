@@ -35,9 +35,9 @@ from scipy.spatial.transform import Rotation
 
 from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
 from frontend.degrade import apply_degradation
-from frontend.geometry import fundamental_from_pose, inv_T, make_T, rotation_angle_deg
+from frontend.geometry import back_project, fundamental_from_pose, inv_T, make_T, rotation_angle_deg
 from frontend.pnp import reprojection_errors, solve_pnp
-from frontend.stereo import StereoMatcher
+from frontend.stereo import StereoMatcher, grey_image as _grey
 from frontend.types import Features, FrameResult, Keyframe, Matches, StereoCamera, StereoFrame, StereoPoints
 
 log = logging.getLogger(__name__)
@@ -85,7 +85,8 @@ class FrameSkipper:
 
 @dataclass
 class _Frame:
-    """What the tracker keeps of a processed frame (no images but the thumbnail)."""
+    """What the tracker keeps of a processed frame: the thumbnail, and the grey rectified images
+    while it is the current or the previous frame (for the track refinement)."""
 
     index: int
     stamp: float
@@ -94,6 +95,8 @@ class _Frame:
     thumbnail: np.ndarray
     T_w_c: np.ndarray = field(default_factory=lambda: np.eye(4))
     ok: bool = True
+    grey: np.ndarray | None = None          # rectified left, uint8
+    grey_right: np.ndarray | None = None    # rectified right, uint8
 
 
 def _sampson_px(T_c_ref: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -111,6 +114,29 @@ def _sampson_px(T_c_ref: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray, K: 
     return d
 
 
+def refine_tracks(ref_grey: np.ndarray, cur_grey: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray,
+                  window_px: int = 11, max_px: float = 2.0) -> np.ndarray:
+    """(N,2) current positions of matched keypoints refined by pyramidal Lucas-Kanade tracking of
+    each reference keypoint's patch, started at the matcher's position.
+
+    A detector puts a keypoint where its response peaks, and that peak moves on the surface as the
+    viewpoint changes; the tracked patch centre stays on the surface point the reference's depth
+    was measured at. A track that fails or moves more than `max_px` keeps the detected position."""
+    uv_cur = np.asarray(uv_cur, np.float64)
+    if len(uv_cur) == 0:
+        return uv_cur.reshape(0, 2).copy()
+    p0 = np.asarray(uv_ref, np.float32).reshape(-1, 1, 2)
+    p1 = uv_cur.astype(np.float32).reshape(-1, 1, 2).copy()
+    w = int(window_px)
+    q, st, _ = cv2.calcOpticalFlowPyrLK(ref_grey, cur_grey, p0, p1, winSize=(w, w), maxLevel=1,
+                                        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
+    q = q.reshape(-1, 2).astype(np.float64)
+    ok = st.reshape(-1).astype(bool) & np.all(np.isfinite(q), axis=1)
+    ok &= np.linalg.norm(q - uv_cur, axis=1) <= max_px
+    return np.where(ok[:, None], q, uv_cur)
+
+
 @dataclass
 class _Attempt:
     ok: bool
@@ -122,6 +148,7 @@ class _Attempt:
     candidate_matches: Matches    # all matches whose reference keypoint has depth
     parallax_px: float = 0.0      # median image displacement of the inliers
     all_matches: Matches = field(default_factory=Matches.empty)   # everything the matcher returned
+    uv_cur: np.ndarray | None = None  # (N,2) current keypoints, the matched ones refined (refine_tracks)
 
 
 class Tracker(FrameSkipper):
@@ -142,6 +169,7 @@ class Tracker(FrameSkipper):
         self.stereo = StereoMatcher(stereo_cfg, camera)
         self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
         self._kf: Keyframe | None = None
+        self._kf_grey: np.ndarray | None = None   # the keyframe's rectified left image (grey)
         self._kf_best_inliers = 0
         self._last: _Frame | None = None
         self._velocity: tuple[np.ndarray, float] | None = None    # (T_prev_cur, dt) of the last tracked step
@@ -189,7 +217,8 @@ class Tracker(FrameSkipper):
             disparity = self.stereo.compute_disparity(frame.left, frame.right)
             stereo = self.stereo.points_from_disparity(fl, disparity, frame.left, frame.right)
         timings["depth"] = (time.perf_counter() - t0) * 1e3
-        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(frame.left)), disparity
+        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(frame.left), grey=_grey(frame.left),
+                      grey_right=_grey(frame.right)), disparity
 
     # --- states -----------------------------------------------------------------------------
     def _initialise(self, cur: _Frame, disparity: np.ndarray | None) -> FrameResult:
@@ -208,7 +237,7 @@ class Tracker(FrameSkipper):
 
     def _track_frame(self, cur: _Frame, disparity: np.ndarray | None, timings: dict[str, float]) -> FrameResult:
         kf = self._kf
-        att = self._attempt(kf.features, kf.stereo, kf.T_w_c, cur, timings)
+        att = self._attempt(kf.features, kf.stereo, kf.T_w_c, self._kf_grey, cur, timings)
         if att.ok:
             T_w_c = kf.T_w_c @ att.T_ref_c
             kf_matches, T_kf_c = att.inlier_matches, att.T_ref_c
@@ -229,6 +258,7 @@ class Tracker(FrameSkipper):
         self._last = cur
         if new_kf:
             assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
+            self._adopt_refined(cur, att, assoc, disparity)
             k = self._make_keyframe(cur, kf, assoc, T_kf_c)
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
                                ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
@@ -244,7 +274,7 @@ class Tracker(FrameSkipper):
         last, kf = self._last, self._kf
         if last is None or not last.ok or last.index == kf.frame_index:
             return None
-        a2 = self._attempt(last.features, last.stereo, last.T_w_c, cur, timings)
+        a2 = self._attempt(last.features, last.stereo, last.T_w_c, last.grey, cur, timings)
         if not a2.ok:
             log.warning("frame %d: tracking against the previous frame %d failed too (%s, %d inliers)",
                         cur.index, last.index, a2.reason, a2.n_inliers)
@@ -255,7 +285,7 @@ class Tracker(FrameSkipper):
         keep = Matches.empty()
         if len(m):
             pts = kf.stereo.points_c[m.idx0]
-            err = reprojection_errors(inv_T(T_kf_c), np.nan_to_num(pts, nan=0.0), cur.features.keypoints_uv[m.idx1], self.K)
+            err = reprojection_errors(inv_T(T_kf_c), np.nan_to_num(pts, nan=0.0), att.uv_cur[m.idx1], self.K)
             good = kf.stereo.valid[m.idx0] & (err <= self.cfg.pnp_reprojection_px)
             keep = m.select(good)
         self.stats["recovered"] += 1
@@ -292,24 +322,31 @@ class Tracker(FrameSkipper):
                            ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
 
     # --- pieces -----------------------------------------------------------------------------
-    def _attempt(self, ref_features: Features, ref_stereo: StereoPoints, T_w_ref: np.ndarray, cur: _Frame,
-                 timings: dict[str, float]) -> _Attempt:
-        """Match the reference's features to the current ones and solve PnP on the reference's 3D points."""
+    def _attempt(self, ref_features: Features, ref_stereo: StereoPoints, T_w_ref: np.ndarray,
+                 ref_grey: np.ndarray | None, cur: _Frame, timings: dict[str, float]) -> _Attempt:
+        """Match the reference's features to the current ones, refine the matched current
+        keypoints (refine_tracks) and solve PnP on the reference's 3D points."""
         t0 = time.perf_counter()
         if len(ref_features) and len(cur.features):
             m = self.fe.match(ref_features, cur.features)
         else:
             m = Matches.empty()
         timings["match"] = timings.get("match", 0.0) + (time.perf_counter() - t0) * 1e3
+        uv_cur = np.asarray(cur.features.keypoints_uv, np.float64).copy()
+        if self.cfg.refine_tracks and len(m) and ref_grey is not None and cur.grey is not None:
+            t0 = time.perf_counter()
+            uv_cur[m.idx1] = refine_tracks(ref_grey, cur.grey, ref_features.keypoints_uv[m.idx0], uv_cur[m.idx1],
+                                           self.cfg.track_refine_window_px, self.cfg.track_refine_max_px)
+            timings["refine"] = timings.get("refine", 0.0) + (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         m3 = m.select(ref_stereo.valid[m.idx0]) if len(m) else m
-        pnp = solve_pnp(ref_stereo.points_c[m3.idx0], cur.features.keypoints_uv[m3.idx1], self.K, self.cfg)
+        pnp = solve_pnp(ref_stereo.points_c[m3.idx0], uv_cur[m3.idx1], self.K, self.cfg)
         timings["pnp"] = timings.get("pnp", 0.0) + (time.perf_counter() - t0) * 1e3
         inl = m3.select(pnp.inliers) if len(m3) else m3
         T_ref_c = inv_T(pnp.T_cur_ref)
-        att = _Attempt(False, "few_inliers", T_ref_c, len(m), pnp.n_inliers, inl, m3, all_matches=m)
+        att = _Attempt(False, "few_inliers", T_ref_c, len(m), pnp.n_inliers, inl, m3, all_matches=m, uv_cur=uv_cur)
         if len(inl):
-            d = ref_features.keypoints_uv[inl.idx0] - cur.features.keypoints_uv[inl.idx1]
+            d = ref_features.keypoints_uv[inl.idx0] - uv_cur[inl.idx1]
             att.parallax_px = float(np.median(np.linalg.norm(d, axis=1)))
         if not pnp.ok or pnp.n_inliers < self.cfg.min_inliers:
             return att
@@ -341,7 +378,7 @@ class Tracker(FrameSkipper):
             return att.inlier_matches
         T_c_kf = inv_T(T_kf_c)
         uv0 = kf.features.keypoints_uv[m.idx0].astype(float)
-        uv1 = cur.features.keypoints_uv[m.idx1].astype(float)
+        uv1 = att.uv_cur[m.idx1]
         valid = np.asarray(kf.stereo.valid, bool)[m.idx0]
         err = np.full(len(m), np.inf)
         if valid.any():
@@ -354,6 +391,34 @@ class Tracker(FrameSkipper):
         if inl:                                      # the PnP inliers always stay
             keep |= np.array([(a, b) in inl for a, b in zip(m.idx0.tolist(), m.idx1.tolist())])
         return m.select(keep)
+
+    def _adopt_refined(self, cur: _Frame, att: _Attempt, assoc: Matches, disparity: np.ndarray | None) -> None:
+        """A new keyframe takes the refined positions of the keypoints it hands to the back end
+        (so the landmark's next observation is tracked from the same patch), with their stereo
+        recomputed there: from the disparity map, or, for keypoint stereo, by moving the right
+        keypoint along with the left one at the same disparity."""
+        if att.uv_cur is None or not len(assoc):
+            return
+        idx = np.asarray(assoc.idx1, np.int64)
+        old = np.asarray(cur.features.keypoints_uv, np.float64)
+        idx = idx[np.any(att.uv_cur[idx] != old[idx], axis=1)]
+        if idx.size == 0:
+            return
+        uv = cur.features.keypoints_uv.copy()
+        uv[idx] = att.uv_cur[idx]
+        f = cur.features
+        cur.features = Features(uv, f.descriptors, f.scores, f.image_size)
+        st = StereoPoints(cur.stereo.uv_right.copy(), cur.stereo.points_c.copy(), cur.stereo.valid.copy())
+        if disparity is not None:
+            sub = self.stereo.points_from_disparity(cur.features.subset(idx), disparity, cur.grey, cur.grey_right)
+            st.uv_right[idx], st.points_c[idx], st.valid[idx] = sub.uv_right, sub.points_c, sub.valid
+        else:
+            v = idx[st.valid[idx]]
+            d = old[v, 0] - st.uv_right[v, 0]
+            shift = att.uv_cur[v] - old[v]
+            st.uv_right[v] = st.uv_right[v] + shift
+            st.points_c[v] = back_project(self.K, att.uv_cur[v], self.stereo.fb / d)
+        cur.stereo = st
 
     def _wants_keyframe(self, cur: _Frame, T_kf_c: np.ndarray, n_inliers: int, parallax_px: float) -> bool:
         c = self.cfg
@@ -386,6 +451,7 @@ class Tracker(FrameSkipper):
         self._next_kf_id += 1
         self.stats["keyframes"] += 1
         self._kf = kf
+        self._kf_grey = cur.grey
         self._kf_best_inliers = 0
         return kf
 

@@ -16,7 +16,7 @@ from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
 from frontend.geometry import fundamental_from_pose, inv_T, pose_error, project, transform_points
 from frontend.mono import MonoTracker
 from frontend.pnp import reprojection_errors
-from frontend.tracker import Tracker, _sampson_px
+from frontend.tracker import Tracker, _sampson_px, refine_tracks
 from frontend.types import StereoFrame
 
 CAM = small_camera()
@@ -319,3 +319,84 @@ def test_sampson_distance_measures_the_epipolar_error():
     assert np.all(d > 2.0 / np.sqrt(2) - 0.05) and np.all(d < 2.0 + 1e-6)
     d_along = _sampson_px(T_c_ref, uv0, uv1 + 2.0 * normal[:, ::-1] * [1, -1], K)   # along the line
     assert np.all(d_along < 0.05)
+
+
+def test_track_refinement_finds_the_reference_patch(sequence):
+    """Lucas-Kanade refinement from a perturbed start lands on the true projection of the
+    reference pixel's surface point (fronto-parallel boards: the truth is exact)."""
+    scene = forest_like_scene(0)
+    poses = trajectory(4)
+    ref, depth = scene.render_stereo(CAM, poses[0])
+    cur, _ = scene.render_stereo(CAM, poses[3])
+    grey = cv2.cvtColor(ref.left, cv2.COLOR_RGB2GRAY) if ref.left.ndim == 3 else ref.left
+    uv0 = cv2.goodFeaturesToTrack(grey, 400, 0.01, 6).reshape(-1, 2).astype(np.float64)
+    uv0 += np.random.default_rng(1).uniform(-0.5, 0.5, uv0.shape)        # off the pixel grid
+    z = cv2.remap(depth.astype(np.float32), uv0[:, 0:1].astype(np.float32), uv0[:, 1:2].astype(np.float32),
+                  cv2.INTER_NEAREST).reshape(-1)
+    win = np.lib.stride_tricks.sliding_window_view(np.pad(depth, 8, mode="edge"), (17, 17))
+    c = np.rint(uv0).astype(int)
+    flat = (win.max(axis=(2, 3)) - win.min(axis=(2, 3)))[c[:, 1], c[:, 0]] < 1e-3 * z   # one board around it
+    P = np.column_stack([(uv0[:, 0] - CAM.cx) / CAM.fx, (uv0[:, 1] - CAM.cy) / CAM.fy, np.ones(len(uv0))]) * z[:, None]
+    truth = project(CAM.K, transform_points(inv_T(poses[3]) @ poses[0], P))
+    inside = flat & np.all((truth > 10) & (truth < [CAM.width - 10, CAM.height - 10]), axis=1)
+    assert inside.sum() > 40
+    uv0, truth = uv0[inside], truth[inside]
+    start = truth + np.random.default_rng(2).uniform(-0.7, 0.7, truth.shape)     # a detector's error
+    cg = cv2.cvtColor(cur.left, cv2.COLOR_RGB2GRAY) if cur.left.ndim == 3 else cur.left
+    out = refine_tracks(grey, cg, uv0, start)
+    e0 = np.linalg.norm(start - truth, axis=1)
+    e1 = np.linalg.norm(out - truth, axis=1)
+    assert np.median(e1) < 0.1 < 0.3 < np.median(e0)
+    assert np.all(np.linalg.norm(out - start, axis=1) <= OdometryConfig().track_refine_max_px + 1e-9)
+
+
+def _true_reprojection_errors(results, poses, depths):
+    """For every keyframe pair: the surface point at each associated keypoint of the previous
+    keyframe (true depth; keypoints inside one board), projected with the true poses, against the new keyframe's keypoint."""
+    errs, prev = [], None
+    for r in results:
+        k = r.keyframe
+        if k is None:
+            continue
+        if prev is not None and len(k.matches_prev):
+            m = k.matches_prev
+            uv0 = prev.features.keypoints_uv[m.idx0].astype(np.float64)
+            d = depths[prev.frame_index]
+            z = cv2.remap(d.astype(np.float32), uv0[:, 0:1].astype(np.float32), uv0[:, 1:2].astype(np.float32),
+                          cv2.INTER_LINEAR).reshape(-1)
+            win = np.lib.stride_tricks.sliding_window_view(np.pad(d, 4, mode="edge"), (9, 9))
+            c = np.clip(np.rint(uv0).astype(int), 0, [CAM.width - 1, CAM.height - 1])
+            flat = (win.max(axis=(2, 3)) - win.min(axis=(2, 3)))[c[:, 1], c[:, 0]] < 1e-3 * z   # one board
+            P = np.column_stack([(uv0[:, 0] - CAM.cx) / CAM.fx, (uv0[:, 1] - CAM.cy) / CAM.fy, np.ones(len(uv0))])
+            T = inv_T(poses[k.frame_index]) @ poses[prev.frame_index]
+            e = np.linalg.norm(project(CAM.K, transform_points(T, P * z[:, None])) - k.features.keypoints_uv[m.idx1], axis=1)
+            errs.append(e[flat & (z < 20)])
+        prev = k
+    return np.concatenate(errs)
+
+
+def test_refined_tracks_follow_the_surface_point_and_keep_stereo_consistent():
+    scene = forest_like_scene(0)
+    poses = trajectory(N)
+    rendered = [scene.render_stereo(CAM, T, i, i * DT) for i, T in enumerate(poses)]
+    frames = [f for f, _ in rendered]
+    depths = [d for _, d in rendered]
+    err = {}
+    for on in (False, True):
+        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(refine_tracks=on))
+        results = _run(tr, frames)
+        assert all(r.ok for r in results)
+        err[on] = _true_reprojection_errors(results, poses, depths)
+        for r in results:
+            k = r.keyframe
+            if k is None:
+                continue
+            if on:
+                assert "refine" in r.timings_ms or k.prev_kf_id is None
+            v = k.stereo.valid                          # the stereo sits on the (refined) keypoints
+            np.testing.assert_allclose(project(CAM.K, k.stereo.points_c[v]), k.features.keypoints_uv[v], atol=1e-3)
+            np.testing.assert_allclose(k.stereo.uv_right[v, 1], k.features.keypoints_uv[v, 1], atol=1e-3)
+    # ORB keypoints sit on the pyramid's grid: the refined observations of the same landmark are
+    # much closer to where its surface point really projects
+    assert np.median(err[True]) < 0.6 * np.median(err[False])
+    assert np.median(err[True]) < 0.25
