@@ -13,7 +13,11 @@ class BackendConfig(BaseModel):
     enabled: bool = True
     # --- local bundle adjustment (ORB-SLAM3 LocalMapping style) ---
     window_size: int = Field(10, ge=2)          # local BA: last N keyframes
-    pixel_sigma: float = Field(1.0, gt=0)       # stereo observation noise (px)
+    # stereo observation noise (px); with the refined tracks (odometry.refine_tracks) the residuals
+    # are a few tenths of a pixel, and 0.5 puts the Huber corner and the chi-square cut (1.4 px)
+    # near them (loop800 BA-only: ATE 0.070 -> 0.060 m, median RPE 0.131 -> 0.065 % against 1.0;
+    # 0.3 removes twice as many observations and is worse again)
+    pixel_sigma: float = Field(0.5, gt=0)
     huber_k: float = Field(1.345, gt=0)         # robust kernel on stereo factors (in sigmas)
     chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %
     chi2_threshold_mono: float = 5.991          # monocular observation outlier test, 2 dof, 95 %
@@ -46,5 +50,7 @@ class BackendConfig(BaseModel):
     # large initial residual still pulls the graph, a false one is down-weighted at the end.
     loop_kernel_annealing: list[float] = Field(default_factory=lambda: [100.0, 10.0, 1.0], min_length=1)
     global_iterations: int = Field(100, ge=1)
-    final_ba: bool = False                      # full BA over all keyframes and landmarks after the pose graph
+    # full BA over all keyframes and landmarks after the pose graph (loop800: 2 s for 90 keyframes;
+    # BA-only chord scatter 20 m apart 0.075 -> 0.067 %)
+    final_ba: bool = True
     final_ba_iterations: int = Field(20, ge=1)

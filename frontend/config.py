@@ -65,8 +65,8 @@ class OdometryConfig(_Strict):
     # the matches within this many pixels of the tracked pose (0 = PnP inliers only)
     kf_assoc_gate_px: float = Field(3.0, ge=0)
     # refine each matched keypoint of the current frame by Lucas-Kanade tracking of the reference
-    # keypoint's patch (the detector's own position drifts with the viewpoint: a measured 0.2 %
-    # short translation even with exact depth; see tools/track_bias.py); a new keyframe keeps the
+    # keypoint's patch (the detector's position moves on the surface with the viewpoint: PnP
+    # translations came out about 0.25 % short, see tools/track_bias.py); a new keyframe keeps the
     # refined positions of its associated keypoints, so a landmark's observations follow one patch
     refine_tracks: bool = True
     track_refine_window_px: int = Field(11, ge=3)   # Lucas-Kanade window (odd)

@@ -233,7 +233,7 @@ def test_a_gross_false_loop_is_down_weighted():
 def test_global_optimisation_moves_landmarks_with_their_anchor_keyframe():
     rng, poses, pts, fe = _scene(n_kf=8, seed=7)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
-    be, _ = _run(seq, global_opt=False)
+    be, _ = _run(seq, BackendConfig(final_ba=False), global_opt=False)   # the pose graph alone
     ids, P = be.landmarks()
     est = be.keyframe_poses()
     local = {lm: transform_points(inv_T(est[be.tracks.anchor(lm)]), p)[0] for lm, p in zip(ids.tolist(), P)}

@@ -5,10 +5,7 @@ detector's keypoints) or refined by Lucas-Kanade tracking (odometry.refine_track
 error of the translation length against the truth (rectified left cameras) is averaged over the
 pairs; "truth 3D + projected truth 2D" is the check of the geometry itself (0 to rounding).
 
-    .venv/bin/python tools/track_bias.py [--rig botanic|ideal] [--frames 400] [--step 4] [--gap 8]
-
-Measured (loop, seed 7, scale 0.5, BotanicGarden-like rig, 97 pairs 0.77 m apart): with exact
-depth the detector's positions make the translation 0.22 % short (sem 0.05 %); refined, +0.01 %.
+    .venv/bin/python tools/track_bias.py [--rig botanic|ideal] [--length 800] [--frames 400] [--step 4] [--gap 8]
 """
 
 from __future__ import annotations
@@ -23,11 +20,15 @@ def main() -> None:
     ap.add_argument("--rig", choices=["botanic", "ideal"], default="botanic",
                     help="botanic: the distorted BotanicGarden-like rig the synthetic bags use; "
                          "ideal: no distortion, parallel cameras (nothing to rectify)")
+    ap.add_argument("--length", type=int, default=800,
+                    help="frames of the synthetic loop (the path depends on it; 800 = the loop800 bag)")
     ap.add_argument("--frames", type=int, default=400, help="first frames of the sequence to use")
     ap.add_argument("--step", type=int, default=4, help="a pair starts every STEP frames")
     ap.add_argument("--gap", type=int, default=8, help="frames between the two of a pair")
     ap.add_argument("--seed", type=int, default=7)
     a = ap.parse_args()
+    if a.frames + a.gap >= a.length:
+        ap.error(f"--frames {a.frames} + --gap {a.gap} must stay below --length {a.length}")
 
     from tqdm import tqdm
 
@@ -48,7 +49,7 @@ def main() -> None:
         T[0, 3] = float(calib.T_left_right[0, 3])
         calib = StereoCalibration(PinholeCamera(K, np.zeros(4), 480, 300), PinholeCamera(K.copy(), np.zeros(4), 480, 300),
                                   T, calib.T_body_cam.copy())
-    world = ForestWorld(a.frames + a.gap + 1, "loop", seed=a.seed, scale=0.5, calibration=calib)
+    world = ForestWorld(a.length, "loop", seed=a.seed, scale=0.5, calibration=calib)
     cam = calib.rectified_camera
     stereo = StereoMatcher(StereoConfig(), cam)
     fe = create_frontend(FeaturesConfig())
