@@ -154,9 +154,10 @@ class Backend:
             sig = self.models.loop_sigmas if noise is None else np.asarray(noise, float).reshape(6)
             self._loops.append(Loop(i, j, T, sigmas=sig))
 
-    def optimize_global(self) -> None:
-        """LM over the pose graph of all keyframes and loops (then full BA if cfg.final_ba);
-        landmarks move with their anchor keyframe."""
+    def optimize_global(self, full_ba: bool | None = None) -> None:
+        """LM over the pose graph of all keyframes and loops, landmarks moving with their anchor
+        keyframe; then a full BA when `full_ba` (default cfg.final_ba). The pipeline asks for
+        the full BA only at the end of the run, not after every loop closure."""
         if len(self._poses) < 2:
             return
         t0 = time.perf_counter()
@@ -165,7 +166,7 @@ class Backend:
         new = optimize_pose_graph(self._poses, edges, self._loops, self._gauge_kf, self.models)
         self._poses.update(new)
         move_with_anchor(self.tracks, self.tracks.ids(), old, self._poses)
-        if self.cfg.final_ba:
+        if self.cfg.final_ba if full_ba is None else full_ba:
             lms = [lm for lm in self.tracks.ids() if usable_landmark(self.tracks, lm)]
             old = {k: T.copy() for k, T in self._poses.items()}
             new_poses, new_points = full_bundle_adjustment(self.tracks, self._poses, self._gauge_kf,

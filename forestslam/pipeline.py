@@ -287,7 +287,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                                         "T_i_j": c.T_i_j.tolist()})
                 if constraints:
                     t0 = time.perf_counter()
-                    backend.optimize_global()
+                    backend.optimize_global(full_ba=False)   # the final BA runs once, at the end
                     closer.update_poses(backend.keyframe_poses())
                     state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
             # the keyframe packet is owned by the stages now; drop image-sized data

@@ -230,15 +230,18 @@ def test_a_gross_false_loop_is_down_weighted():
     assert max(pose_error(before[k], after[k])[0] for k in range(n)) < 0.05
 
 
-def test_global_optimisation_moves_landmarks_with_their_anchor_keyframe():
+@pytest.mark.parametrize("final_ba", [False, True])
+def test_global_optimisation_moves_landmarks_with_their_anchor_keyframe(final_ba):
+    """The pose graph alone (final_ba off, or skipped for this call as the pipeline does after a
+    loop closure) moves every landmark rigidly with its anchor keyframe."""
     rng, poses, pts, fe = _scene(n_kf=8, seed=7)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe)
-    be, _ = _run(seq, BackendConfig(final_ba=False), global_opt=False)   # the pose graph alone
+    be, _ = _run(seq, BackendConfig(final_ba=final_ba), global_opt=False)
     ids, P = be.landmarks()
     est = be.keyframe_poses()
     local = {lm: transform_points(inv_T(est[be.tracks.anchor(lm)]), p)[0] for lm, p in zip(ids.tolist(), P)}
     be.add_loop(0, 7, inv_T(poses[0]) @ poses[7] @ make_T(np.eye(3), [0.0, 0.0, 0.05]))  # a 5 cm-off loop
-    be.optimize_global()
+    be.optimize_global(full_ba=False) if final_ba else be.optimize_global()
     est2 = be.keyframe_poses()
     assert max(pose_error(est[k], est2[k])[0] for k in est) > 1e-3     # the loop did move poses
     ids2, P2 = be.landmarks()
