@@ -3,7 +3,8 @@ and some pairs become keyframes.
 
 Per frame: left features (and right ones for keypoint stereo) are extracted once, stereo depth
 gives 3D points at the left keypoints, the current left features are matched to the reference
-frame's, and PnP-RANSAC on the reference's 3D points gives the relative pose.
+frame's, the matched current keypoints are refined by Lucas-Kanade tracking of the reference's
+patches (`refine_tracks`), and PnP-RANSAC on the reference's 3D points gives the relative pose.
 
 Two modes:
 - "keyframe" (default): every frame is tracked against the last keyframe; a new keyframe is made
