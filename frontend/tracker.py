@@ -210,16 +210,16 @@ class Tracker(FrameSkipper):
             fl, fr = self.fe.extract(frame.left), None
         timings["extract"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
+        gl, gr = _grey(frame.left), _grey(frame.right)     # once: SGBM, LK and the thumbnail take grey
         disparity = None
         if keypoint_stereo:
             lr = self.fe.match(fl, fr) if len(fl) and len(fr) else Matches.empty()
             stereo = self.stereo.points_from_matches(fl, fr, lr)
         else:
-            disparity = self.stereo.compute_disparity(frame.left, frame.right)
-            stereo = self.stereo.points_from_disparity(fl, disparity, frame.left, frame.right)
+            disparity = self.stereo.compute_disparity(gl, gr)
+            stereo = self.stereo.points_from_disparity(fl, disparity, gl, gr)
         timings["depth"] = (time.perf_counter() - t0) * 1e3
-        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(frame.left), grey=_grey(frame.left),
-                      grey_right=_grey(frame.right)), disparity
+        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(gl), grey=gl, grey_right=gr), disparity
 
     # --- states -----------------------------------------------------------------------------
     def _initialise(self, cur: _Frame, disparity: np.ndarray | None) -> FrameResult:
