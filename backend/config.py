@@ -26,12 +26,17 @@ class BackendConfig(BaseModel):
     odometry_sigma_rot_deg: float = Field(1.0, gt=0)
     odometry_sigma_trans_m: float = Field(0.05, gt=0)
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
-    local_ba_relative_tol: float = Field(1e-5, gt=0)  # LM stops when the error decreases by less than this
-    # Re-run LM after outlier removal when a removed observation had chi2 above this: a gross
-    # outlier, whose (Huber-bounded) pull still biases the solution. The tail of well-modelled
-    # Gaussian noise that the 95 % test also removes hardly changes it. 0 = re-run whenever
-    # anything was removed (ORB-SLAM3), which doubles the cost on noisy data.
-    reoptimize_chi2: float = Field(50.0, ge=0)
+    # LM stops when the error decreases by less than this fraction. The tail of the convergence is
+    # slow (0.1 % per iteration after 4-5 iterations); at 1e-5 every pass ran the full 10
+    # iterations, at 1e-3 it takes 4-5, with the same trajectory (loop800: BA ATE 0.0714 -> 0.0709 m).
+    local_ba_relative_tol: float = Field(1e-3, gt=0)
+    # Re-run LM after outlier removal when a removed observation's reprojection error was above
+    # this (pixels): a gross outlier, whose (Huber-bounded) pull still biases the solution. The
+    # tail of well-modelled noise that the 95 % test also removes hardly changes it. In pixels, not
+    # in sigmas, so that a smaller pixel_sigma does not turn ordinary residuals into "gross" ones
+    # (a chi2 of 50 at pixel_sigma 0.5 is 3.5 px and made second passes frequent; 7 px is the old
+    # 50 at 1 px). 0 = re-run whenever anything was removed (ORB-SLAM3), which doubles the cost.
+    reoptimize_error_px: float = Field(7.0, ge=0)
     fixed_sigma: float = Field(1e-6, gt=0)      # prior sigma (rad, m) that holds fixed keyframes / the gauge
     solver: Literal["lm"] = "lm"                # measured against iSAM2 in tools/bench_backend.py
     min_landmark_depth_m: float = 0.1

@@ -47,7 +47,8 @@ class LocalBAStats:
     between_added: int = 0              # odometry between factors added for poorly connected keyframes
     error_before: float = 0.0
     error_after: float = 0.0
-    iterations: int = 0
+    iterations: int = 0                 # LM iterations, all passes
+    passes: int = 0                     # LM passes (a second one follows the removal of gross outliers)
     ok: bool = True                     # False when LM failed and the estimates were left as they were
 
 
@@ -123,6 +124,7 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
             break
         if pass_no == 0:
             stats.error_before = e0
+        stats.passes += 1
         stats.error_after = e1
         stats.iterations += iters
         for k in variable_l:
@@ -138,7 +140,7 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
             tracks.remove_observation(lm, kf)
         n_bad = int(bad.sum())
         n_removed_total += n_bad
-        if pass_no == 1 or not np.any(chi2[bad] > cfg.reoptimize_chi2):
+        if pass_no == 1 or not np.any(chi2[bad] > (cfg.reoptimize_error_px / cfg.pixel_sigma) ** 2):
             break
         lms = [lm for lm in lms if usable_landmark(tracks, lm)]
     stats.n_removed = n_removed_total

@@ -126,6 +126,20 @@ def test_robust_kernel_and_outlier_removal_survive_ten_percent_gross_outliers():
     assert np.mean(left) < 0.01                            # what stays in the map is (nearly) outlier-free
 
 
+def test_a_second_lm_pass_follows_gross_outliers_not_the_noise_tail():
+    # noise twice the modelled sigma (0.5 px): the chi-square test removes the tail of the
+    # residuals, but no residual comes near reoptimize_error_px (7 px), so LM runs once
+    rng, poses, pts, fe = _scene(seed=3)
+    noisy = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=1.0)
+    _, stats = _run(noisy, global_opt=False)
+    assert sum(s.n_removed for s in stats) > 50
+    assert max(s.passes for s in stats) == 1
+    # gross outliers: LM runs again without them
+    gross = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=1.0, outlier_fraction=0.10)
+    _, stats = _run(gross, global_opt=False)
+    assert sum(s.passes == 2 for s in stats) >= len(stats) // 2
+
+
 def test_monocular_reobservations_keep_tracks_alive():
     rng, poses, pts, fe = _scene(seed=2)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, mono_fraction=0.3)
