@@ -27,9 +27,10 @@ class BackendConfig(BaseModel):
     odometry_sigma_trans_m: float = Field(0.05, gt=0)
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
     # LM stops when the error decreases by less than this fraction. The tail of the convergence is
-    # slow (0.1 % per iteration after 4-5 iterations); at 1e-5 every pass ran the full 10
-    # iterations, at 1e-3 it takes 4-5, with the same trajectory (loop800: BA ATE 0.0714 -> 0.0709 m).
-    local_ba_relative_tol: float = Field(1e-3, gt=0)
+    # slow (about 0.1 % per iteration after 4-5 iterations), so at 1e-5 a pass runs all
+    # local_ba_iterations. 1e-3 stops after 4-5 and halves the cost, but the 2000-frame loop's
+    # BA-only ATE went from 0.149 to 0.157 m (tools/backend_replay.py); accuracy first.
+    local_ba_relative_tol: float = Field(1e-5, gt=0)
     # Re-run LM after outlier removal when a removed observation's reprojection error was above
     # this (pixels): a gross outlier, whose (Huber-bounded) pull still biases the solution. The
     # tail of well-modelled noise that the 95 % test also removes hardly changes it. In pixels, not
