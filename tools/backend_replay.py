@@ -85,9 +85,8 @@ def _chord_errors(traj, gt, segment_m: float) -> np.ndarray:
 
 
 def replay(a: argparse.Namespace) -> None:
-    import yaml
-
     from backend import Backend
+    from forestslam.config import load_config
     from forestslam.evaluation import evaluate
     from forestslam.pipeline import anchored_trajectory
     from forestslam.trajectory import Trajectory
@@ -95,15 +94,10 @@ def replay(a: argparse.Namespace) -> None:
 
     with open(a.recording, "rb") as f:
         d = pickle.load(f)
-    update = {}
     for kv in a.set:
-        key, _, value = kv.partition("=")
-        if not key.startswith("backend.") or not value:
+        if not kv.startswith("backend."):
             raise SystemExit(f"--set {kv!r}: only backend.KEY=VALUE settings can be replayed")
-        update[key.removeprefix("backend.")] = yaml.safe_load(value)
-    from backend.config import BackendConfig
-
-    cfg = BackendConfig.model_validate(update)   # this code's back end defaults, not the recording's
+    cfg = load_config(None, a.set).backend    # this code's back-end defaults, not the recording's
     calib = d["calibration"]
     be = Backend(cfg, calib.rectified_camera)
     t0 = time.perf_counter()
