@@ -112,6 +112,11 @@ class _FrameRecord:
     T_kf_c: np.ndarray | None
     status: str
 
+    @classmethod
+    def from_result(cls, res: FrameResult) -> "_FrameRecord":
+        return cls(res.index, res.stamp, res.T_w_c.copy(), res.ref_kf_id,
+                   None if res.T_kf_c is None else res.T_kf_c.copy(), res.status)
+
 
 @dataclass
 class RunState:
@@ -255,8 +260,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         state.time("track_ms", (time.perf_counter() - t0) * 1e3)
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
-        state.frames.append(_FrameRecord(res.index, res.stamp, res.T_w_c.copy(), res.ref_kf_id,
-                                         None if res.T_kf_c is None else res.T_kf_c.copy(), res.status))
+        state.frames.append(_FrameRecord.from_result(res))
         kf: Keyframe | None = res.keyframe
         if kf is not None:
             state.kf_stamps[kf.id] = kf.stamp

@@ -52,8 +52,7 @@ def record(a: argparse.Namespace) -> None:
         res = tracker.track(frame)
         if res is None:
             continue
-        state.frames.append(_FrameRecord(res.index, res.stamp, res.T_w_c.copy(), res.ref_kf_id,
-                                         None if res.T_kf_c is None else res.T_kf_c.copy(), res.status))
+        state.frames.append(_FrameRecord.from_result(res))
         kf = res.keyframe
         if kf is not None:
             state.kf_odometry[kf.id] = kf.T_w_c.copy()
