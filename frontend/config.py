@@ -50,6 +50,19 @@ class StereoConfig(_Strict):
     subpixel_max_spread_px: float = 1.0     # SGBM at keypoints: max spread of the 4 disparities interpolated
     refine_subpixel: bool = True            # SGBM at keypoints: refine the disparity by 1-D Lucas-Kanade
     refine_window_px: int = Field(11, ge=3) # Lucas-Kanade window (odd)
+    # SGBM at keypoints: then refine it once more with the left patch sheared by the disparity plane
+    # fitted around the keypoint (a square window on the ground, whose disparity grows downwards,
+    # came out 0.04 px too near at 3-6 m on the synthetic forest; sheared: 0.001 px, and the
+    # median |error| fell from 0.15 to 0.06 px; frontend/anchored.py)
+    refine_plane: bool = True
+    plane_window_px: int = Field(13, ge=3)  # disparity-plane fit window (odd)
+    # SGBM at keypoints: no depth where less than this share of the plane window's disparities lie
+    # on the keypoint's surface: a window across a depth edge (trunk against background) mixes two
+    # surfaces: on loop800, keypoints with a share of 0.3-0.6 / 0.6-0.8 / 0.8-0.95 / above had
+    # disparities off by 0.84 / 0.46 / 0.23 / 0.06 px (median |error|). 0.8 left the loop test's
+    # verification too few near stereo inliers (6-18 where 0 gives 18-31); 0.7 gives 12-24.
+    # 0 = keep them all
+    min_surface_share: float = Field(0.7, ge=0, le=1)
 
 
 class OdometryConfig(_Strict):
@@ -71,6 +84,12 @@ class OdometryConfig(_Strict):
     refine_tracks: bool = True
     track_refine_window_px: int = Field(11, ge=3)   # Lucas-Kanade window (odd)
     track_refine_max_px: float = Field(2.0, gt=0)   # a refinement moving the keypoint further is discarded
+    # a new keyframe's keypoints that continue a track are measured against the track's first
+    # keyframe patch, warped by the homography of the surface plane fitted to that keyframe's
+    # disparity map (frontend/anchored.py): the observations of a landmark then have independent
+    # errors instead of the drift of a chain of patch-to-patch tracks (needs refine_tracks)
+    anchor_refine: bool = True
+    anchor_plane_window_px: int = Field(13, ge=3)   # disparity-plane fit window (odd)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
     kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had

@@ -13,6 +13,7 @@ import logging
 import cv2
 import numpy as np
 
+from frontend.anchored import disparity_planes, track_warped
 from frontend.config import StereoConfig
 from frontend.geometry import back_project
 from frontend.types import Features, Matches, StereoCamera, StereoPoints
@@ -101,7 +102,10 @@ class StereoMatcher:
         `subpixel_max_spread_px`, and the interpolated depth is inside the depth range. With the
         rectified images given and `refine_subpixel`, each disparity is refined by 1-D Lucas-Kanade
         tracking of the keypoint's patch into the right image (SGBM's sub-pixel step is biased low
-        by a few hundredths of a pixel at short range; see tools/stereo_bias.py)."""
+        by a few hundredths of a pixel at short range; see tools/stereo_bias.py), and with
+        `refine_plane` once more with the patch sheared by the local disparity plane (slanted
+        ground). Keypoints whose plane window lies less than `min_surface_share` on their own
+        surface (a depth edge) get no depth."""
         uv = np.asarray(features.keypoints_uv, np.float64).reshape(-1, 2)
         n = uv.shape[0]
         out = empty_stereo(n)
@@ -132,8 +136,16 @@ class StereoMatcher:
         ok &= np.isfinite(d) & (d >= self.d_min) & (d <= self.d_max) & (d > 0)
         sel = idx[ok]
         d = d[ok]
+        planes = None
+        if sel.size and (self.cfg.min_surface_share > 0 or self.cfg.refine_plane):
+            planes, share = disparity_planes(disparity, uv[sel], d, self.cfg.plane_window_px // 2)
+            keep = ~(share < self.cfg.min_surface_share)         # NaN (window off the image) stays
+            sel, d, planes = sel[keep], d[keep], planes[keep]
         if self.cfg.refine_subpixel and left is not None and right is not None and sel.size:
-            d = self._refine(grey_image(left), grey_image(right), uv[sel], d)
+            gl, gr = grey_image(left), grey_image(right)
+            d = self._refine(gl, gr, uv[sel], d)
+            if self.cfg.refine_plane:
+                d = self._refine_sheared(gl, gr, uv[sel], d, planes)
             keep = np.isfinite(d) & (d >= self.d_min) & (d <= self.d_max)
             sel, d = sel[keep], d[keep]
         self._fill(out, sel, uv[sel], d, uv[sel, 1])
@@ -153,6 +165,21 @@ class StereoMatcher:
         d_ref = uv[:, 0] - p1[:, 0]
         ok = st.reshape(-1).astype(bool) & (np.abs(p1[:, 1] - uv[:, 1]) < 0.5) & (np.abs(d_ref - d) < 1.0)
         return np.where(ok, d_ref, d)
+
+    def _refine_sheared(self, gl: np.ndarray, gr: np.ndarray, uv: np.ndarray, d: np.ndarray,
+                        planes: np.ndarray) -> np.ndarray:
+        """Disparities refined by Lucas-Kanade of the left patch warped by its disparity plane
+        d = a u + b v + c (a left offset (x, y) lands at (x - a x - b y, y) in the right image);
+        a keypoint whose track fails, leaves its row by 0.5 px or moves by more than 1 px keeps d."""
+        n = len(uv)
+        J = np.zeros((n, 2, 2))
+        J[:, 0, 0] = 1.0 - planes[:, 0]
+        J[:, 0, 1] = -planes[:, 1]
+        J[:, 1, 1] = 1.0
+        start = np.column_stack([uv[:, 0] - d, uv[:, 1]])
+        p, ok = track_warped(gl, gr, uv, start, J, int(self.cfg.refine_window_px), max_px=1.0, min_ncc=0.0)
+        ok &= np.abs(p[:, 1] - uv[:, 1]) < 0.5
+        return np.where(ok, uv[:, 0] - p[:, 0], d)
 
     # --- sparse ---------------------------------------------------------------------------
     def points_from_matches(self, feat_left: Features, feat_right: Features, matches: Matches) -> StereoPoints:

@@ -5,6 +5,9 @@ Per frame: left features (and right ones for keypoint stereo) are extracted once
 gives 3D points at the left keypoints, the current left features are matched to the reference
 frame's, the matched current keypoints are refined by Lucas-Kanade tracking of the reference's
 patches (`refine_tracks`), and PnP-RANSAC on the reference's 3D points gives the relative pose.
+When a frame becomes a keyframe, the keypoints it hands on for a track are measured once more,
+against the patch of the track's first keyframe warped by the local surface plane
+(`anchor_refine`, frontend/anchored.py), so a landmark's observations do not drift.
 
 Two modes:
 - "keyframe" (default): every frame is tracked against the last keyframe; a new keyframe is made
@@ -34,6 +37,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from frontend.anchored import disparity_planes, plane_affines, track_warped
 from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
 from frontend.degrade import apply_degradation
 from frontend.geometry import back_project, fundamental_from_pose, inv_T, make_T, rotation_angle_deg
@@ -139,6 +143,16 @@ def refine_tracks(ref_grey: np.ndarray, cur_grey: np.ndarray, uv_ref: np.ndarray
 
 
 @dataclass
+class _Anchors:
+    """Per keypoint of the current keyframe: the keyframe its track began in (-1: none, the keypoint
+    has no depth there), its position and its disparity plane (a, b, c) in that keyframe."""
+
+    kf_id: np.ndarray     # (N,) int64
+    uv: np.ndarray        # (N,2)
+    plane: np.ndarray     # (N,3)
+
+
+@dataclass
 class _Attempt:
     ok: bool
     reason: str                   # "" | "few_inliers" | "jump"
@@ -176,6 +190,8 @@ class Tracker(FrameSkipper):
         self._velocity: tuple[np.ndarray, float] | None = None    # (T_prev_cur, dt) of the last tracked step
         self._n_bridged = 0
         self._next_kf_id = 0
+        self._anchors: _Anchors | None = None       # of the current keyframe's keypoints
+        self._anchor_images: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # kf id -> (grey float32, T_w_c)
 
     # --- public ---------------------------------------------------------------------------
     @property
@@ -230,7 +246,7 @@ class Tracker(FrameSkipper):
             log.warning("frame %d: only %d stereo points, waiting for a better frame to initialise", cur.index, n_valid)
             self._last = None
             return FrameResult(cur.index, cur.stamp, cur.T_w_c.copy(), False, "lost", disparity=disparity)
-        kf = self._make_keyframe(cur, None, None, None)
+        kf = self._make_keyframe(cur, None, None, None, disparity)
         self._last = cur
         log.info("frame %d: initialised with %d stereo points (keyframe %d)", cur.index, n_valid, kf.id)
         return FrameResult(cur.index, cur.stamp, cur.T_w_c.copy(), True, "init", ref_kf_id=kf.id, T_kf_c=np.eye(4),
@@ -259,8 +275,9 @@ class Tracker(FrameSkipper):
         self._last = cur
         if new_kf:
             assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
+            self._refine_against_anchors(cur, att, assoc, T_kf_c, timings)
             self._adopt_refined(cur, att, assoc, disparity)
-            k = self._make_keyframe(cur, kf, assoc, T_kf_c)
+            k = self._make_keyframe(cur, kf, assoc, T_kf_c, disparity)
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
                                ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
         return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
@@ -316,7 +333,7 @@ class Tracker(FrameSkipper):
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), False, "lost", att.n_matches, att.n_inliers,
                                ref_kf_id=kf.id, T_kf_c=inv_T(kf.T_w_c) @ T_w_c, disparity=disparity)
         self._n_bridged = 0
-        k = self._make_keyframe(cur, kf, Matches.empty(), inv_T(kf.T_w_c) @ T_w_c)
+        k = self._make_keyframe(cur, kf, Matches.empty(), inv_T(kf.T_w_c) @ T_w_c, disparity)
         log.warning("frame %d: lost after %d bridged frames; keyframe renewed (keyframe %d at the motion-model pose)",
                     cur.index, self.cfg.max_bridged_frames, k.id)
         return FrameResult(cur.index, cur.stamp, T_w_c.copy(), False, "lost", att.n_matches, att.n_inliers,
@@ -365,6 +382,21 @@ class Tracker(FrameSkipper):
         att.reason = ""
         return att
 
+    def _pose_errors(self, kf: Keyframe, T_kf_c: np.ndarray, idx0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
+        """(N,) disagreement in pixels of current positions uv1 of keyframe keypoints idx0 with the
+        pose T_kf_c: reprojection error of the keyframe's stereo point, or where the keypoint has
+        no depth the Sampson distance to the epipolar geometry."""
+        idx0 = np.asarray(idx0, np.int64)
+        T_c_kf = inv_T(T_kf_c)
+        valid = np.asarray(kf.stereo.valid, bool)[idx0]
+        err = np.full(len(idx0), np.inf)
+        if valid.any():
+            err[valid] = reprojection_errors(T_c_kf, kf.stereo.points_c[idx0[valid]], uv1[valid], self.K)
+        mono = ~valid
+        if mono.any():
+            err[mono] = _sampson_px(T_c_kf, kf.features.keypoints_uv[idx0[mono]].astype(float), uv1[mono], self.K)
+        return err
+
     def _association_matches(self, kf: Keyframe, cur: _Frame, att: _Attempt, T_kf_c: np.ndarray) -> Matches:
         """The matches a new keyframe hands to the back end for data association: the PnP inliers
         plus every other match that agrees with the tracked pose within `kf_assoc_gate_px`
@@ -377,21 +409,66 @@ class Tracker(FrameSkipper):
         m = att.all_matches
         if gate <= 0 or not len(m):
             return att.inlier_matches
-        T_c_kf = inv_T(T_kf_c)
-        uv0 = kf.features.keypoints_uv[m.idx0].astype(float)
-        uv1 = att.uv_cur[m.idx1]
-        valid = np.asarray(kf.stereo.valid, bool)[m.idx0]
-        err = np.full(len(m), np.inf)
-        if valid.any():
-            err[valid] = reprojection_errors(T_c_kf, kf.stereo.points_c[m.idx0[valid]], uv1[valid], self.K)
-        mono = ~valid
-        if mono.any():
-            err[mono] = _sampson_px(T_c_kf, uv0[mono], uv1[mono], self.K)
-        keep = err <= gate
+        keep = self._pose_errors(kf, T_kf_c, m.idx0, att.uv_cur[m.idx1]) <= gate
         inl = set(zip(att.inlier_matches.idx0.tolist(), att.inlier_matches.idx1.tolist()))
         if inl:                                      # the PnP inliers always stay
             keep |= np.array([(a, b) in inl for a, b in zip(m.idx0.tolist(), m.idx1.tolist())])
         return m.select(keep)
+
+    def _refine_against_anchors(self, cur: _Frame, att: _Attempt, assoc: Matches, T_kf_c: np.ndarray,
+                                timings: dict[str, float]) -> None:
+        """Re-measure the associated current keypoints (att.uv_cur) against the first patch of their
+        tracks, warped by the plane homography (frontend/anchored.py), so a landmark's
+        observations do not inherit each other's errors. A keypoint whose warped track fails, or
+        lands where it disagrees with the tracked pose by more than the association gate, keeps
+        its position."""
+        an = self._anchors
+        if not (self.cfg.refine_tracks and self.cfg.anchor_refine) or an is None or att.uv_cur is None or not len(assoc) or cur.grey is None:
+            return
+        t0 = time.perf_counter()
+        i0 = np.asarray(assoc.idx0, np.int64)
+        i1 = np.asarray(assoc.idx1, np.int64)
+        a_ids = an.kf_id[i0]
+        cur_f = cur.grey.astype(np.float32)
+        for a in np.unique(a_ids[a_ids >= 0]).tolist():
+            if a not in self._anchor_images:
+                continue
+            grey_a, T_w_a = self._anchor_images[a]
+            sel = np.flatnonzero(a_ids == a)
+            uv_a = an.uv[i0[sel]]
+            _, J, ok = plane_affines(self.K, inv_T(cur.T_w_c) @ T_w_a, an.plane[i0[sel]], self.stereo.fb, uv_a)
+            if not ok.any():
+                continue
+            sel, uv_a, J = sel[ok], uv_a[ok], J[ok]
+            init = att.uv_cur[i1[sel]]
+            uv, good = track_warped(grey_a, cur_f, uv_a, init, J, self.cfg.track_refine_window_px,
+                                    max_px=self.cfg.track_refine_max_px)
+            gate = max(self.cfg.kf_assoc_gate_px, self.cfg.pnp_reprojection_px)
+            good &= self._pose_errors(self._kf, T_kf_c, i0[sel], uv) <= gate
+            att.uv_cur[i1[sel[good]]] = uv[good]
+        timings["anchor"] = timings.get("anchor", 0.0) + (time.perf_counter() - t0) * 1e3
+
+    def _new_anchors(self, cur: _Frame, kf_id: int, assoc: Matches | None, disparity: np.ndarray | None) -> _Anchors:
+        """Anchors of a new keyframe's keypoints: inherited through `assoc` from the previous
+        keyframe's where that track has one, else the keypoint itself where it has depth."""
+        uv = np.asarray(cur.features.keypoints_uv, np.float64).reshape(-1, 2)
+        st = cur.stereo
+        n = len(uv)
+        valid = np.asarray(st.valid, bool).reshape(-1)
+        d = np.full(n, np.nan)
+        d[valid] = uv[valid, 0] - np.asarray(st.uv_right, np.float64)[valid, 0]
+        plane = np.full((n, 3), np.nan)
+        if valid.any():
+            plane[valid] = disparity_planes(disparity, uv[valid], d[valid], self.cfg.anchor_plane_window_px // 2)[0]
+        out = _Anchors(np.where(valid, kf_id, -1).astype(np.int64), uv.copy(), plane)
+        prev = self._anchors
+        if prev is not None and assoc is not None and len(assoc):
+            i0 = np.asarray(assoc.idx0, np.int64)
+            i1 = np.asarray(assoc.idx1, np.int64)
+            inh = prev.kf_id[i0] >= 0
+            i0, i1 = i0[inh], i1[inh]
+            out.kf_id[i1], out.uv[i1], out.plane[i1] = prev.kf_id[i0], prev.uv[i0], prev.plane[i0]
+        return out
 
     def _adopt_refined(self, cur: _Frame, att: _Attempt, assoc: Matches, disparity: np.ndarray | None) -> None:
         """A new keyframe takes the refined positions of the keypoints it hands to the back end
@@ -445,12 +522,18 @@ class Tracker(FrameSkipper):
         return bool(reasons)
 
     def _make_keyframe(self, cur: _Frame, prev: Keyframe | None, matches_prev: Matches | None,
-                       T_prev_c: np.ndarray | None) -> Keyframe:
+                       T_prev_c: np.ndarray | None, disparity: np.ndarray | None = None) -> Keyframe:
         kf = Keyframe(self._next_kf_id, cur.index, cur.stamp, cur.T_w_c.copy(), cur.features, cur.stereo,
                       prev_kf_id=None if prev is None else prev.id, matches_prev=matches_prev,
                       T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail)
         self._next_kf_id += 1
         self.stats["keyframes"] += 1
+        if self.cfg.refine_tracks and self.cfg.anchor_refine and cur.grey is not None:
+            self._anchors = self._new_anchors(cur, kf.id, matches_prev, disparity)
+            live = set(np.unique(self._anchors.kf_id[self._anchors.kf_id >= 0]).tolist())
+            self._anchor_images = {k: v for k, v in self._anchor_images.items() if k in live}
+            if kf.id in live:
+                self._anchor_images[kf.id] = (cur.grey.astype(np.float32), cur.T_w_c.copy())
         self._kf = kf
         self._kf_grey = cur.grey
         self._kf_best_inliers = 0

@@ -216,3 +216,38 @@ def test_sgbm_on_the_synthetic_forest_matches_ray_cast_depth():
     assert np.median(err) < 0.3 and np.mean(err > 1.0) < 0.08
     rel = np.abs(cam.fx * cam.baseline / disp[ok] - z[ok]) / z[ok]
     assert np.median(rel) < 0.05
+
+
+def test_sheared_refinement_on_slanted_ground_and_no_depth_across_depth_edges():
+    """On the ground the disparity grows downwards, so a square patch is sheared in the right image:
+    refining with the patch warped by the local disparity plane is more precise there (measured
+    0.044 -> 0.018 px median |error|). Keypoints whose window straddles a depth edge (trunk against
+    backdrop) get no depth with min_surface_share, which removes the worst disparities
+    (measured p90 |error| 1.33 -> 0.41 px) and keeps almost all of the ground's."""
+    cam = small_camera(480, 300, 360.0)
+    f, dep = forest_like_scene(3, fx=360.0).render_stereo(cam, np.eye(4))
+    uv = cv2.goodFeaturesToTrack(f.left, 1500, 0.005, 4).reshape(-1, 2).astype(np.float32)
+    uv += np.float32(np.random.default_rng(0).uniform(-0.5, 0.5, uv.shape))
+    feats = Features(uv, np.zeros((len(uv), 1), np.float32), np.ones(len(uv), np.float32), (480, 300))
+    fb = cam.fx * cam.baseline
+    gt = cv2.remap((fb / dep).astype(np.float32), uv[:, :1], uv[:, 1:], cv2.INTER_LINEAR).reshape(-1)
+    win = np.lib.stride_tricks.sliding_window_view(np.pad(dep, 6, mode="edge"), (13, 13))
+    rel = ((win.max(axis=(2, 3)) - win.min(axis=(2, 3))) / dep)[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    ground = (uv[:, 1] > cam.cy + 20) & (rel < 0.3) & np.isfinite(gt)
+    edge = (rel > 0.5) & np.isfinite(gt)
+    assert ground.sum() > 200 and edge.sum() > 100
+    res = {}
+    for name, cfg in (("square", StereoConfig(refine_plane=False, min_surface_share=0)),
+                      ("sheared", StereoConfig(min_surface_share=0)), ("default", StereoConfig())):
+        m = StereoMatcher(cfg, cam)
+        st = m.points_from_disparity(feats, m.compute_disparity(f.left, f.right), f.left, f.right)
+        res[name] = (st.valid, np.abs(uv[:, 0] - st.uv_right[:, 0] - gt))
+    v_sq, e_sq = res["square"]
+    v_sh, e_sh = res["sheared"]
+    v_df, e_df = res["default"]
+    assert np.array_equal(v_sq, v_sh)                         # the shear changes values, not validity
+    assert np.median(e_sh[v_sh & ground]) < 0.6 * np.median(e_sq[v_sq & ground])
+    assert np.percentile(e_df[v_df & edge], 90) < 0.5 * np.percentile(e_sh[v_sh & edge], 90)
+    assert (v_df & ground).sum() > 0.85 * (v_sh & ground).sum()
+    assert (v_df & edge).sum() < 0.6 * (v_sh & edge).sum()
+    assert not np.any(v_df & ~v_sh)                           # the share test only removes depth

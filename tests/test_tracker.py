@@ -400,3 +400,61 @@ def test_refined_tracks_follow_the_surface_point_and_keep_stereo_consistent():
     # much closer to where its surface point really projects
     assert np.median(err[True]) < 0.6 * np.median(err[False])
     assert np.median(err[True]) < 0.25
+
+
+def _errors_by_track_age(results, poses, depths):
+    """{age: errors} of every keyframe observation of a track (followed through matches_prev)
+    against the true projection of the surface point under the track's first keypoint (true
+    depth; keypoints inside one board)."""
+    kfs = [r.keyframe for r in results if r.keyframe is not None]
+    first: dict[tuple[int, int], tuple[int, np.ndarray, int]] = {}   # (kf id, kp) -> (frame, point, age)
+    by_age: dict[int, list[float]] = {}
+    for k in kfs:
+        d = depths[k.frame_index]
+        win = np.lib.stride_tricks.sliding_window_view(np.pad(d, 4, mode="edge"), (9, 9))
+        spread = win.max(axis=(2, 3)) - win.min(axis=(2, 3))
+        uv = k.features.keypoints_uv.astype(np.float64)
+        inherited = {}
+        if k.matches_prev is not None:
+            for i0, i1 in zip(k.matches_prev.idx0.tolist(), k.matches_prev.idx1.tolist()):
+                if (k.prev_kf_id, i0) in first:
+                    inherited[i1] = first[(k.prev_kf_id, i0)]
+        for i in range(len(uv)):
+            if i in inherited:
+                f, P, age = inherited[i]
+                T = inv_T(poses[k.frame_index]) @ poses[f]
+                e = np.linalg.norm(project(CAM.K, transform_points(T, P[None]))[0] - uv[i])
+                by_age.setdefault(age + 1, []).append(e)
+                first[(k.id, i)] = (f, P, age + 1)
+                continue
+            c = np.clip(np.rint(uv[i]).astype(int), 0, [CAM.width - 1, CAM.height - 1])
+            z = float(d[c[1], c[0]])
+            if np.isfinite(z) and z < 20 and spread[c[1], c[0]] < 1e-3 * z:
+                ray = np.array([(uv[i, 0] - CAM.cx) / CAM.fx, (uv[i, 1] - CAM.cy) / CAM.fy, 1.0])
+                z = float(cv2.remap(d.astype(np.float32), np.float32([[uv[i, 0]]]), np.float32([[uv[i, 1]]]),
+                                    cv2.INTER_LINEAR)[0, 0])
+                first[(k.id, i)] = (k.frame_index, ray * z, 0)
+    return {a: np.array(v) for a, v in by_age.items()}
+
+
+def test_anchored_reobservations_do_not_drift_with_track_age():
+    """A track's later keyframe observations are measured against its first patch (warped by the
+    plane homography), not chained patch to patch: their error against the true surface point
+    stays at the level of the first re-observation instead of growing with every keyframe."""
+    scene = forest_like_scene(2)
+    poses = trajectory(24)
+    rendered = [scene.render_stereo(CAM, T, i, i * DT) for i, T in enumerate(poses)]
+    frames = [f for f, _ in rendered]
+    depths = [d for _, d in rendered]
+    med = {}
+    for on in (False, True):
+        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_refine=on))
+        results = _run(tr, frames)
+        assert all(r.ok for r in results)
+        by_age = _errors_by_track_age(results, poses, depths)
+        old = np.concatenate([v for a, v in by_age.items() if a >= 2])
+        med[on] = (np.median(by_age[1]), np.median(old), len(old))
+    # measured: chained 0.25 / 0.55 / 0.83 / 1.06 px at ages 1-4, anchored 0.03 / 0.05 / 0.08 / 0.09
+    assert med[True][2] >= 30 and med[False][2] >= 30
+    assert med[True][1] < 0.3 * med[False][1]
+    assert med[True][1] < 0.15 and med[True][0] < 0.1
