@@ -13,11 +13,12 @@ class BackendConfig(BaseModel):
     enabled: bool = True
     # --- local bundle adjustment (ORB-SLAM3 LocalMapping style) ---
     window_size: int = Field(10, ge=2)          # local BA: last N keyframes
-    # stereo observation noise (px); with the refined tracks (odometry.refine_tracks) the residuals
-    # are a few tenths of a pixel, and 0.5 puts the Huber corner and the chi-square cut (1.4 px)
-    # near them (loop800 BA-only: ATE 0.070 -> 0.060 m, median RPE 0.131 -> 0.065 % against 1.0;
-    # 0.3 removes twice as many observations and is worse again)
-    pixel_sigma: float = Field(0.5, gt=0)
+    # stereo observation noise (px). With the anchored re-observations (odometry.anchor_refine) and
+    # the sheared disparities (stereo.refine_plane) the observations are 0.17 px off the truth one
+    # keyframe later; replaying a loop800 recording, BA-only median RPE / ATE: sigma 0.7 0.071 % /
+    # 0.026 m, 0.5 0.054 % / 0.021 m, 0.3 0.009 % / 0.017 m, 0.25 0.008 % / 0.014 m, 0.2 0.025 % /
+    # 0.019 m (with patch-to-patch tracks, 0.5 had been best)
+    pixel_sigma: float = Field(0.25, gt=0)
     huber_k: float = Field(1.345, gt=0)         # robust kernel on stereo factors (in sigmas)
     chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %
     chi2_threshold_mono: float = 5.991          # monocular observation outlier test, 2 dof, 95 %
