@@ -375,12 +375,15 @@ def _true_reprojection_errors(results, poses, depths):
     return np.concatenate(errs)
 
 
-def test_refined_tracks_follow_the_surface_point_and_keep_stereo_consistent():
-    scene = forest_like_scene(0)
-    poses = trajectory(N)
+def _render(scene, n):
+    """Frames, true poses and left depths of the scene along trajectory(n)."""
+    poses = trajectory(n)
     rendered = [scene.render_stereo(CAM, T, i, i * DT) for i, T in enumerate(poses)]
-    frames = [f for f, _ in rendered]
-    depths = [d for _, d in rendered]
+    return [f for f, _ in rendered], poses, [d for _, d in rendered]
+
+
+def test_refined_tracks_follow_the_surface_point_and_keep_stereo_consistent():
+    frames, poses, depths = _render(forest_like_scene(0), N)
     err = {}
     for on in (False, True):
         tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(refine_tracks=on))
@@ -441,11 +444,7 @@ def test_anchored_reobservations_do_not_drift_with_track_age():
     """A track's later keyframe observations are measured against its first patch (warped by the
     plane homography), not chained patch to patch: their error against the true surface point
     stays at the level of the first re-observation instead of growing with every keyframe."""
-    scene = forest_like_scene(2)
-    poses = trajectory(24)
-    rendered = [scene.render_stereo(CAM, T, i, i * DT) for i, T in enumerate(poses)]
-    frames = [f for f, _ in rendered]
-    depths = [d for _, d in rendered]
+    frames, poses, depths = _render(forest_like_scene(2), 24)
     med = {}
     for on in (False, True):
         tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_refine=on))
