@@ -116,8 +116,11 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
     gx, gy = np.meshgrid(r, r)
     off = np.stack([gx.reshape(-1), gy.reshape(-1)], 1)           # (P,2) current-image offsets
     S = len(r)
-    with np.errstate(invalid="ignore"):
-        Jinv = np.linalg.inv(J)
+    J = np.asarray(J, np.float64).reshape(n, 2, 2)
+    det_j = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+    invertible = np.isfinite(det_j) & (np.abs(det_j) > 1e-6)
+    Jinv = np.repeat(np.eye(2)[None], n, axis=0)
+    Jinv[invertible] = np.linalg.inv(J[invertible])
     src = uv_anchor[:, None, :] + np.einsum("nij,pj->npi", Jinv, off)   # (N,P,2) anchor positions
     T = _sample(anchor, src).reshape(n, S, S)
     Tx = 0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])
@@ -130,7 +133,7 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
                    np.stack([(Tx * Ty).sum((1, 2)), (Ty * Ty).sum((1, 2))], -1)], 1)
     det = Hs[:, 0, 0] * Hs[:, 1, 1] - Hs[:, 0, 1] ** 2
     ok = np.isfinite(det) & (det > 1e-6 * np.maximum(np.trace(Hs, axis1=1, axis2=2), 1e-12) ** 2) & (t_std > 1.0)
-    ok &= np.all(np.isfinite(src.reshape(n, -1)), axis=1)
+    ok &= invertible & np.all(np.isfinite(src.reshape(n, -1)), axis=1)
     Hinv = np.zeros_like(Hs)
     Hinv[ok] = np.linalg.inv(Hs[ok])
     p = uv_init.copy()

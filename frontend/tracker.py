@@ -423,8 +423,11 @@ class Tracker(FrameSkipper):
         lands where it disagrees with the tracked pose by more than the association gate, keeps
         its position."""
         an = self._anchors
-        if not (self.cfg.refine_tracks and self.cfg.anchor_refine) or an is None or att.uv_cur is None or not len(assoc) or cur.grey is None:
+        if not (self.cfg.refine_tracks and self.cfg.anchor_refine):
             return
+        if an is None or att.uv_cur is None or not len(assoc) or cur.grey is None:
+            return
+        gate = max(self.cfg.kf_assoc_gate_px, self.cfg.pnp_reprojection_px)
         t0 = time.perf_counter()
         i0 = np.asarray(assoc.idx0, np.int64)
         i1 = np.asarray(assoc.idx1, np.int64)
@@ -443,7 +446,6 @@ class Tracker(FrameSkipper):
             init = att.uv_cur[i1[sel]]
             uv, good = track_warped(grey_a, cur_f, uv_a, init, J, self.cfg.track_refine_window_px,
                                     max_px=self.cfg.track_refine_max_px)
-            gate = max(self.cfg.kf_assoc_gate_px, self.cfg.pnp_reprojection_px)
             good &= self._pose_errors(self._kf, T_kf_c, i0[sel], uv) <= gate
             att.uv_cur[i1[sel[good]]] = uv[good]
         timings["anchor"] = timings.get("anchor", 0.0) + (time.perf_counter() - t0) * 1e3

@@ -49,7 +49,8 @@ def test_plane_affines_predict_points_of_a_tilted_plane_exactly():
     uv = np.column_stack([rng.uniform(20, 460, 50), rng.uniform(200, 290, 50)])
     z = 1.5 * CAM.fy / (uv[:, 1] - CAM.cy)        # depth of the ground under each pixel
     d = FB / z                                    # = (fb / (1.5 fy)) (v - cy): affine in the pixel
-    planes = np.column_stack([np.zeros(50), np.full(50, FB / (1.5 * CAM.fy)), np.full(50, -FB * CAM.cy / (1.5 * CAM.fy))])
+    k = FB / (1.5 * CAM.fy)
+    planes = np.column_stack([np.zeros(50), np.full(50, k), np.full(50, -k * CAM.cy)])
     np.testing.assert_allclose(np.sum(planes * np.column_stack([uv, np.ones(50)]), 1), d)
     T_c_a = inv_T(T_w_c) @ T_w_a
 
@@ -100,6 +101,10 @@ def test_warped_track_finds_the_surface_point_after_a_large_viewpoint_change():
     p, good = track_warped(fa.left, fc.left, uv, init, J)
     assert good.mean() > 0.7
     assert np.all(p[~good] == init[~good])                      # failures keep the start
+    J_bad = J.copy()
+    J_bad[:5] = 0.0                                             # singular warps fail, and only they
+    p_bad, good_bad = track_warped(fa.left, fc.left, uv, init, J_bad)
+    assert not good_bad[:5].any() and np.array_equal(good_bad[5:], good[5:])
     err = np.linalg.norm(p[good] - truth[good], axis=1)
     q, st, _ = cv2.calcOpticalFlowPyrLK(fa.left, fc.left, uv.astype(np.float32).reshape(-1, 1, 2),
                                         init.astype(np.float32).reshape(-1, 1, 2).copy(), winSize=(11, 11),
