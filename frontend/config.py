@@ -89,6 +89,9 @@ class OdometryConfig(_Strict):
     # disparity map (frontend/anchored.py): the observations of a landmark then have independent
     # errors instead of the drift of a chain of patch-to-patch tracks (needs refine_tracks)
     anchor_refine: bool = True
+    # a keypoint whose anchored re-measurement fails: "keep" its chained position as the track's
+    # next observation, or "end" the track there (the keypoint starts a new landmark and anchor)
+    anchor_failed: Literal["keep", "end"] = "keep"
     anchor_plane_window_px: int = Field(13, ge=3)   # disparity-plane fit window (odd)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)

@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 # previous frame, frames bridged by the motion model, frames declared lost (the keyframe is renewed
 # from them when they have enough stereo points), and (mono) frames taken as standing still
 STAT_KEYS = ("frames", "skipped", "keyframes", "not_initialised", "failures_few_inliers", "failures_jump",
-             "recovered", "bridged", "reinitialisations", "stationary")
+             "recovered", "bridged", "reinitialisations", "stationary", "anchor_measured", "anchor_failed")
 
 
 def thumbnail(image: np.ndarray, factor: int = 4) -> np.ndarray:
@@ -275,7 +275,7 @@ class Tracker(FrameSkipper):
         self._last = cur
         if new_kf:
             assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
-            self._refine_against_anchors(cur, att, assoc, T_kf_c, timings)
+            assoc = self._refine_against_anchors(cur, att, assoc, T_kf_c, timings)
             self._adopt_refined(cur, att, assoc, disparity)
             k = self._make_keyframe(cur, kf, assoc, T_kf_c, disparity)
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
@@ -416,22 +416,24 @@ class Tracker(FrameSkipper):
         return m.select(keep)
 
     def _refine_against_anchors(self, cur: _Frame, att: _Attempt, assoc: Matches, T_kf_c: np.ndarray,
-                                timings: dict[str, float]) -> None:
+                                timings: dict[str, float]) -> Matches:
         """Re-measure the associated current keypoints (att.uv_cur) against the first patch of their
         tracks, warped by the plane homography (frontend/anchored.py), so a landmark's
         observations do not inherit each other's errors. A keypoint whose warped track fails, or
         lands where it disagrees with the tracked pose by more than the association gate, keeps
-        its position."""
+        its position; with `anchor_failed: end` its association is also dropped, so its track
+        ends at the previous keyframe and the keypoint starts a new one. Returns the associations."""
         an = self._anchors
         if not (self.cfg.refine_tracks and self.cfg.anchor_refine):
-            return
+            return assoc
         if an is None or att.uv_cur is None or not len(assoc) or cur.grey is None:
-            return
+            return assoc
         gate = max(self.cfg.kf_assoc_gate_px, self.cfg.pnp_reprojection_px)
         t0 = time.perf_counter()
         i0 = np.asarray(assoc.idx0, np.int64)
         i1 = np.asarray(assoc.idx1, np.int64)
         a_ids = an.kf_id[i0]
+        failed = np.zeros(len(assoc), bool)
         cur_f = cur.grey.astype(np.float32)
         for a in np.unique(a_ids[a_ids >= 0]).tolist():
             if a not in self._anchor_images:
@@ -440,6 +442,7 @@ class Tracker(FrameSkipper):
             sel = np.flatnonzero(a_ids == a)
             uv_a = an.uv[i0[sel]]
             _, J, ok = plane_affines(self.K, inv_T(cur.T_w_c) @ T_w_a, an.plane[i0[sel]], self.stereo.fb, uv_a)
+            failed[sel[~ok]] = True
             if not ok.any():
                 continue
             sel, uv_a, J = sel[ok], uv_a[ok], J[ok]
@@ -448,7 +451,13 @@ class Tracker(FrameSkipper):
                                     max_px=self.cfg.track_refine_max_px)
             good &= self._pose_errors(self._kf, T_kf_c, i0[sel], uv) <= gate
             att.uv_cur[i1[sel[good]]] = uv[good]
+            failed[sel[~good]] = True
         timings["anchor"] = timings.get("anchor", 0.0) + (time.perf_counter() - t0) * 1e3
+        self.stats["anchor_measured"] += int((a_ids >= 0).sum())
+        self.stats["anchor_failed"] += int(failed.sum())
+        if self.cfg.anchor_failed == "end" and failed.any():
+            return assoc.select(~failed)
+        return assoc
 
     def _new_anchors(self, cur: _Frame, kf_id: int, assoc: Matches | None, disparity: np.ndarray | None) -> _Anchors:
         """Anchors of a new keyframe's keypoints: inherited through `assoc` from the previous

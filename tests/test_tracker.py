@@ -457,3 +457,33 @@ def test_anchored_reobservations_do_not_drift_with_track_age():
     assert med[True][2] >= 30 and med[False][2] >= 30
     assert med[True][1] < 0.3 * med[False][1]
     assert med[True][1] < 0.15 and med[True][0] < 0.1
+
+
+def test_failed_anchored_remeasurements_end_their_tracks_when_asked(monkeypatch):
+    """anchor_failed: end drops the association of every keypoint whose anchored re-measurement
+    fails, so such a track ends and the keypoint starts a new landmark; "keep" hands it on at
+    its chained position. Every warped track is made to fail here."""
+    import frontend.tracker as tracker_mod
+
+    def failing(grey_a, cur_f, uv_a, init, J, window, max_px=2.0, min_ncc=0.8):
+        return np.asarray(init, np.float64).copy(), np.zeros(len(init), bool)
+
+    monkeypatch.setattr(tracker_mod, "track_warped", failing)
+    frames, _, _ = _render(forest_like_scene(2), 14)
+    kept_with_depth = {}
+    for mode in ("keep", "end"):
+        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_failed=mode))
+        results = _run(tr, frames)
+        assert all(r.ok for r in results)
+        kfs = {r.keyframe.id: r.keyframe for r in results if r.keyframe is not None}
+        assert len(kfs) >= 3
+        assert tr.stats["anchor_measured"] > 50 and tr.stats["anchor_failed"] == tr.stats["anchor_measured"]
+        n = 0
+        for k in kfs.values():
+            if k.matches_prev is not None and len(k.matches_prev):
+                n += int(kfs[k.prev_kf_id].stereo.valid[k.matches_prev.idx0].sum())
+        kept_with_depth[mode] = n
+    # every keypoint with depth in the previous keyframe has an anchor there, so its
+    # re-measurement was tried and failed: "end" hands none of them on, "keep" hands them all on
+    assert kept_with_depth["end"] == 0
+    assert kept_with_depth["keep"] >= 50

@@ -134,6 +134,11 @@ def replay(a: argparse.Namespace) -> None:
         chords = (f"chords {len(c)}: signed mean {c.mean():+.4f} %, std {c.std():.4f} %, median |e| "
                   f"{np.median(np.abs(c)):.4f} %" if len(c) else "no chord of one segment")
         print(f"  {name:9s} median RPE {rpe}, {d['segment_m']:g} m segments; ATE {ate} | {chords}")
+        if a.segments and m.detail is not None and len(m.detail.rpe_pairs):
+            dt = m.detail
+            err = ", ".join(f"{e:.3f}" for e in dt.rpe_errors_pct)
+            print(f"            leaderboard segments (ends at GT path m {', '.join(f'{x:.0f}' for x in dt.rpe_distances_m)})"
+                  f": |error| % {err}")
     if a.truth:
         _truth_report(d, be)
 
@@ -208,6 +213,7 @@ def main() -> None:
     p.add_argument("recording")
     p.add_argument("--set", action="append", default=[], metavar="backend.KEY=VALUE")
     p.add_argument("--truth", action="store_true", help="observation errors against the synthetic world")
+    p.add_argument("--segments", action="store_true", help="print each leaderboard RPE segment's error")
     a = ap.parse_args()
     record(a) if a.cmd == "record" else replay(a)
 
