@@ -19,7 +19,13 @@ class BackendConfig(BaseModel):
     # 0.026 m, 0.5 0.054 % / 0.021 m, 0.3 0.009 % / 0.017 m, 0.25 0.008 % / 0.014 m, 0.2 0.025 % /
     # 0.019 m (with patch-to-patch tracks, 0.5 had been best)
     pixel_sigma: float = Field(0.25, gt=0)
-    huber_k: float = Field(1.345, gt=0)         # robust kernel on stereo factors (in sigmas)
+    # Huber kernel on stereo and projection factors (in sigmas). The tails of the observation
+    # errors are skewed along the image flow, and a kernel that lets them pull shortens the
+    # trajectory: replaying loop800 (odometry.anchor_failed end), BA-only signed 20 m chord error
+    # / ATE at k 1.345 -0.057 % / 0.0127 m, 1.0 -0.043 % / 0.0112 m, 0.7 -0.030 % / 0.0092 m,
+    # 0.5 -0.019 % / 0.0077 m, 0.3 -0.013 % / 0.0078 m, 0.2 -0.014 % / 0.0078 m. At 0.5 the
+    # loop2000 recording went from 0.0675 to 0.0545 m ATE (tools/backend_replay.py)
+    huber_k: float = Field(0.5, gt=0)
     chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %
     chi2_threshold_mono: float = 5.991          # monocular observation outlier test, 2 dof, 95 %
     use_mono_observations: bool = True          # a re-observation without a stereo match -> projection factor

@@ -90,8 +90,11 @@ class OdometryConfig(_Strict):
     # errors instead of the drift of a chain of patch-to-patch tracks (needs refine_tracks)
     anchor_refine: bool = True
     # a keypoint whose anchored re-measurement fails: "keep" its chained position as the track's
-    # next observation, or "end" the track there (the keypoint starts a new landmark and anchor)
-    anchor_failed: Literal["keep", "end"] = "keep"
+    # next observation, or "end" the track there (the keypoint starts a new landmark and anchor).
+    # loop800 (tools/backend_replay.py --truth): with "keep" the observations five or more
+    # keyframes into a track were -0.19 px off along the flow, with "end" -0.05 px; local BA
+    # removed 11 instead of 36 outliers per keyframe and the BA-only ATE fell from 0.021 to 0.013 m
+    anchor_failed: Literal["keep", "end"] = "end"
     anchor_plane_window_px: int = Field(13, ge=3)   # disparity-plane fit window (odd)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
