@@ -67,6 +67,13 @@ class StereoConfig(_Strict):
 
 class OdometryConfig(_Strict):
     mode: Literal["keyframe", "frame_interval"] = "keyframe"   # frame_interval: frame-to-frame, each a keyframe
+    # how frames between keyframes are tracked: "flow" follows the keyframe's keypoints by pyramidal
+    # Lucas-Kanade (a few ms; the learned extractor and matcher run only at keyframes, and wherever
+    # the flow fails), "match" extracts and matches learned features on every frame
+    between_keyframes: Literal["flow", "match"] = "flow"
+    flow_window_px: int = Field(21, ge=5)    # pyramidal LK window between consecutive frames (odd)
+    flow_levels: int = Field(3, ge=0)        # pyramid levels above the full image
+    flow_fb_max_px: float = Field(1.0, gt=0)  # forward-backward disagreement above this: track dropped
     frame_interval: int = Field(1, ge=1)    # process every k-th frame (the original system: frame_interval mode, k per sequence)
     pnp_backend: Literal["opencv", "pycolmap"] = "opencv"
     pnp_confidence: float = 0.99

@@ -9,6 +9,13 @@ When a frame becomes a keyframe, the keypoints it hands on for a track are measu
 against the patch of the track's first keyframe warped by the local surface plane
 (`anchor_refine`, frontend/anchored.py), so a landmark's observations do not drift.
 
+Between keyframes (`between_keyframes: flow`, the default) a frame is not given learned
+features: the keyframe's keypoints with depth are followed from frame to frame by pyramidal
+Lucas-Kanade flow (forward-backward checked), refined against the keyframe's patches as above,
+and PnP on the keyframe's 3D points gives the pose. Only a frame that is to become a keyframe,
+or one whose flow fails, is measured in full (features, stereo, matching to the keyframe), so
+every keyframe and every association the back end sees comes from the learned matcher.
+
 Two modes:
 - "keyframe" (default): every frame is tracked against the last keyframe; a new keyframe is made
   (from the current frame) when the tracked share of the keyframe's points falls, the inliers
@@ -97,7 +104,7 @@ class _Frame:
     stamp: float
     features: Features
     stereo: StereoPoints
-    thumbnail: np.ndarray
+    thumbnail: np.ndarray | None          # (None for a frame tracked by flow: it never becomes a keyframe)
     T_w_c: np.ndarray = field(default_factory=lambda: np.eye(4))
     ok: bool = True
     grey: np.ndarray | None = None          # rectified left, uint8
@@ -153,6 +160,38 @@ class _Anchors:
 
 
 @dataclass
+class _Flow:
+    """The current keyframe's keypoints followed by optical flow: their indices in the keyframe's
+    features, their positions in the previous frame, and that frame's grey image."""
+
+    idx: np.ndarray            # (M,) int64 keyframe keypoint indices (with depth)
+    uv: np.ndarray             # (M,2) float32 positions in `grey`
+    grey: np.ndarray           # previous frame's rectified left image (grey uint8)
+    best_inliers: int = 0      # most PnP inliers a flow frame had against this keyframe
+
+
+def flow_track(prev_grey: np.ndarray, cur_grey: np.ndarray, uv_prev: np.ndarray, window_px: int, levels: int,
+               fb_max_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M,2) positions in `cur_grey` of points `uv_prev` of `prev_grey` by pyramidal Lucas-Kanade,
+    and (M,) bool: tracked both ways and back within `fb_max_px` of where it started."""
+    if len(uv_prev) == 0:
+        return np.zeros((0, 2), np.float64), np.zeros(0, bool)
+    p0 = np.asarray(uv_prev, np.float32).reshape(-1, 1, 2)
+    w = int(window_px)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-2)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev_grey, cur_grey, p0, None, winSize=(w, w), maxLevel=levels,
+                                          criteria=crit)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur_grey, prev_grey, p1, None, winSize=(w, w), maxLevel=levels,
+                                           criteria=crit)
+    q = p1.reshape(-1, 2).astype(np.float64)
+    fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+    h, wd = cur_grey.shape[:2]
+    ok = st1.reshape(-1).astype(bool) & st2.reshape(-1).astype(bool) & np.all(np.isfinite(q), axis=1)
+    ok &= (fb <= fb_max_px) & (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= wd - 1) & (q[:, 1] <= h - 1)
+    return q, ok
+
+
+@dataclass
 class _Attempt:
     ok: bool
     reason: str                   # "" | "few_inliers" | "jump"
@@ -192,6 +231,7 @@ class Tracker(FrameSkipper):
         self._next_kf_id = 0
         self._anchors: _Anchors | None = None       # of the current keyframe's keypoints
         self._anchor_images: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # kf id -> (grey float32, T_w_c)
+        self._flow: _Flow | None = None             # the keyframe's keypoints followed between keyframes
 
     # --- public ---------------------------------------------------------------------------
     @property
@@ -207,11 +247,16 @@ class Tracker(FrameSkipper):
         timings: dict[str, float] = {}
         t_all = time.perf_counter()
         frame = apply_degradation(frame, self.degradation)
-        cur, disparity = self._measure(frame, timings)
-        if self._kf is None:
-            res = self._initialise(cur, disparity)
-        else:
-            res = self._track_frame(cur, disparity, timings)
+        res = None
+        use_flow = self._flow is not None and self.cfg.between_keyframes == "flow" and self.cfg.mode == "keyframe"
+        if use_flow:
+            res = self._track_by_flow(frame, timings)
+        if res is None:
+            cur, disparity = self._measure(frame, timings)
+            if self._kf is None:
+                res = self._initialise(cur, disparity)
+            else:
+                res = self._track_frame(cur, disparity, timings, force_keyframe=use_flow)
         timings["total"] = (time.perf_counter() - t_all) * 1e3
         res.timings_ms = timings
         return res
@@ -252,7 +297,45 @@ class Tracker(FrameSkipper):
         return FrameResult(cur.index, cur.stamp, cur.T_w_c.copy(), True, "init", ref_kf_id=kf.id, T_kf_c=np.eye(4),
                            keyframe=kf, disparity=disparity)
 
-    def _track_frame(self, cur: _Frame, disparity: np.ndarray | None, timings: dict[str, float]) -> FrameResult:
+    def _track_by_flow(self, frame: StereoFrame, timings: dict[str, float]) -> FrameResult | None:
+        """Track the frame by optical flow of the keyframe's keypoints (see the module docstring).
+        None when the frame is to become a keyframe or the flow failed: it is then measured in full."""
+        t0 = time.perf_counter()
+        kf, fl, c = self._kf, self._flow, self.cfg
+        grey = _grey(frame.left)
+        uv, ok = flow_track(fl.grey, grey, fl.uv, c.flow_window_px, c.flow_levels, c.flow_fb_max_px)
+        idx, uv = fl.idx[ok], uv[ok]
+        if c.refine_tracks and len(idx) and self._kf_grey is not None:
+            uv = refine_tracks(self._kf_grey, grey, kf.features.keypoints_uv[idx], uv, c.track_refine_window_px,
+                               c.track_refine_max_px)
+        pnp = solve_pnp(kf.stereo.points_c[idx], uv, self.K, c)
+        timings["flow"] = (time.perf_counter() - t0) * 1e3
+        if not pnp.ok or pnp.n_inliers < c.min_inliers:
+            log.debug("frame %d: flow tracking failed (%d of %d tracks inliers)", frame.index, pnp.n_inliers,
+                      len(idx))
+            return None
+        T_kf_c = inv_T(pnp.T_cur_ref)
+        T_w_c = kf.T_w_c @ T_kf_c
+        if self._implausible_jump(frame.index, frame.stamp, T_w_c):
+            return None
+        inl = np.asarray(pnp.inliers, bool)
+        n_inl = int(inl.sum())
+        fl.best_inliers = max(fl.best_inliers, n_inl)
+        parallax = float(np.median(np.linalg.norm(kf.features.keypoints_uv[idx[inl]] - uv[inl], axis=1)))
+        none = np.zeros(0, np.int64)
+        no_stereo = StereoPoints(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool))
+        cur = _Frame(frame.index, frame.stamp, kf.features.subset(none), no_stereo, None, T_w_c, True, grey)
+        if self._wants_keyframe(cur, T_kf_c, n_inl, parallax, fl.best_inliers):
+            return None
+        self._update_velocity(T_w_c, frame.stamp)
+        self._n_bridged = 0
+        self._last = cur
+        self._flow = _Flow(idx[inl], uv[inl].astype(np.float32), grey, fl.best_inliers)
+        return FrameResult(frame.index, frame.stamp, T_w_c.copy(), True, "ok", len(idx), n_inl, ref_kf_id=kf.id,
+                           T_kf_c=T_kf_c.copy())
+
+    def _track_frame(self, cur: _Frame, disparity: np.ndarray | None, timings: dict[str, float],
+                     force_keyframe: bool = False) -> FrameResult:
         kf = self._kf
         att = self._attempt(kf.features, kf.stereo, kf.T_w_c, self._kf_grey, cur, timings)
         if att.ok:
@@ -271,7 +354,8 @@ class Tracker(FrameSkipper):
         self._update_velocity(T_w_c, cur.stamp)
         self._n_bridged = 0
         self._kf_best_inliers = max(self._kf_best_inliers, len(kf_matches))
-        new_kf = self._wants_keyframe(cur, T_kf_c, len(kf_matches), att.parallax_px) or not att.ok
+        new_kf = (force_keyframe or not att.ok
+                  or self._wants_keyframe(cur, T_kf_c, len(kf_matches), att.parallax_px, self._kf_best_inliers))
         self._last = cur
         if new_kf:
             assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
@@ -290,8 +374,8 @@ class Tracker(FrameSkipper):
         On success the current frame will become a keyframe; its matches to the old keyframe are
         those of the failed attempt that agree with the recovered pose."""
         last, kf = self._last, self._kf
-        if last is None or not last.ok or last.index == kf.frame_index:
-            return None
+        if last is None or not last.ok or last.index == kf.frame_index or not len(last.features):
+            return None     # (a frame tracked by flow has no features of its own)
         a2 = self._attempt(last.features, last.stereo, last.T_w_c, last.grey, cur, timings)
         if not a2.ok:
             log.warning("frame %d: tracking against the previous frame %d failed too (%s, %d inliers)",
@@ -368,19 +452,26 @@ class Tracker(FrameSkipper):
             att.parallax_px = float(np.median(np.linalg.norm(d, axis=1)))
         if not pnp.ok or pnp.n_inliers < self.cfg.min_inliers:
             return att
-        # implausible jump: compare with the previous processed frame's pose (tracked or bridged)
-        if self._last is not None:
-            dt = cur.stamp - self._last.stamp
-            T_last_c = inv_T(self._last.T_w_c) @ T_w_ref @ T_ref_c
-            dist = float(np.linalg.norm(T_last_c[:3, 3]))
-            ang = rotation_angle_deg(T_last_c[:3, :3])
-            if dt > 0 and (dist / dt > self.cfg.max_speed_mps or ang / dt > self.cfg.max_angular_speed_dps):
-                log.debug("frame %d: jump of %.2f m / %.1f deg in %.3f s", cur.index, dist, ang, dt)
-                att.reason = "jump"
-                return att
+        if self._implausible_jump(cur.index, cur.stamp, T_w_ref @ T_ref_c):
+            att.reason = "jump"
+            return att
         att.ok = True
         att.reason = ""
         return att
+
+    def _implausible_jump(self, index: int, stamp: float, T_w_c: np.ndarray) -> bool:
+        """Faster than `max_speed_mps` / `max_angular_speed_dps` since the previous processed frame
+        (tracked or bridged)?"""
+        if self._last is None:
+            return False
+        dt = stamp - self._last.stamp
+        T_last_c = inv_T(self._last.T_w_c) @ T_w_c
+        dist = float(np.linalg.norm(T_last_c[:3, 3]))
+        ang = rotation_angle_deg(T_last_c[:3, :3])
+        if dt > 0 and (dist / dt > self.cfg.max_speed_mps or ang / dt > self.cfg.max_angular_speed_dps):
+            log.debug("frame %d: jump of %.2f m / %.1f deg in %.3f s", index, dist, ang, dt)
+            return True
+        return False
 
     def _pose_errors(self, kf: Keyframe, T_kf_c: np.ndarray, idx0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
         """(N,) disagreement in pixels of current positions uv1 of keyframe keypoints idx0 with the
@@ -509,12 +600,14 @@ class Tracker(FrameSkipper):
             st.points_c[v] = back_project(self.K, att.uv_cur[v], self.stereo.fb / d)
         cur.stereo = st
 
-    def _wants_keyframe(self, cur: _Frame, T_kf_c: np.ndarray, n_inliers: int, parallax_px: float) -> bool:
+    def _wants_keyframe(self, cur: _Frame, T_kf_c: np.ndarray, n_inliers: int, parallax_px: float,
+                        best_inliers: int) -> bool:
+        """`best_inliers`: the most inliers a frame tracked the same way had against this keyframe."""
         c = self.cfg
         if c.mode == "frame_interval":
             return True
         kf = self._kf
-        ratio = n_inliers / max(1, self._kf_best_inliers)
+        ratio = n_inliers / max(1, best_inliers)
         reasons = []
         if ratio < c.kf_min_tracked_ratio:
             reasons.append(f"tracked ratio {ratio:.2f}")
@@ -548,6 +641,10 @@ class Tracker(FrameSkipper):
         self._kf = kf
         self._kf_grey = cur.grey
         self._kf_best_inliers = 0
+        self._flow = None
+        if cur.grey is not None:
+            idx = np.flatnonzero(np.asarray(cur.stereo.valid, bool))
+            self._flow = _Flow(idx, np.asarray(cur.features.keypoints_uv, np.float32)[idx], cur.grey)
         return kf
 
     def _update_velocity(self, T_w_c: np.ndarray, stamp: float) -> None:

@@ -16,7 +16,7 @@ from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
 from frontend.geometry import fundamental_from_pose, inv_T, pose_error, project, transform_points
 from frontend.mono import MonoTracker
 from frontend.pnp import reprojection_errors
-from frontend.tracker import Tracker, _sampson_px, refine_tracks
+from frontend.tracker import Tracker, _sampson_px, flow_track, refine_tracks
 from frontend.types import StereoFrame
 
 CAM = small_camera()
@@ -64,35 +64,41 @@ def _run(tracker, frames):
     return [tracker.track(f) for f in frames]
 
 
-def test_keyframe_tracking_recovers_the_motion(sequence):
+@pytest.mark.parametrize("between", ["flow", "match"])
+def test_keyframe_tracking_recovers_the_motion(sequence, between):
     frames, gt = sequence
     fe = CountingFrontend()
-    tr = Tracker(fe, CAM, StereoConfig(), OdometryConfig())
+    tr = Tracker(fe, CAM, StereoConfig(), OdometryConfig(between_keyframes=between))
     results = _run(tr, frames)
     assert [r.status for r in results] == ["init"] + ["ok"] * (N - 1)
     dt, dr = pose_error(gt[-1], results[-1].T_w_c)
     path = sum(np.linalg.norm(gt[i + 1][:3, 3] - gt[i][:3, 3]) for i in range(N - 1))
     assert dt < 0.02 * path and dr < 0.5                # 2.3 m travelled
     assert max(pose_error(g, r.T_w_c)[0] for g, r in zip(gt, results)) < 0.06
-    assert fe.n_extract == N and fe.n_pair == 0         # one extraction per frame, never again
     s = tr.stats
     assert s["frames"] == N and s["failures_few_inliers"] == s["failures_jump"] == s["bridged"] == 0
     kfs = [r.keyframe for r in results if r.keyframe is not None]
     assert 2 <= len(kfs) < N and s["keyframes"] == len(kfs)
     assert [k.id for k in kfs] == list(range(len(kfs)))
+    # match: one extraction per frame, never again; flow: only the keyframes are extracted
+    assert fe.n_extract == (N if between == "match" else len(kfs)) and fe.n_pair == 0
 
 
-@pytest.mark.parametrize("gate_px", [0.0, 3.0])
-def test_frame_results_and_keyframes_are_consistent(sequence, gate_px):
+@pytest.mark.parametrize("gate_px,between", [(0.0, "match"), (3.0, "match"), (3.0, "flow")])
+def test_frame_results_and_keyframes_are_consistent(sequence, gate_px, between):
     frames, _ = sequence
-    cfg = OdometryConfig(kf_assoc_gate_px=gate_px)
+    cfg = OdometryConfig(kf_assoc_gate_px=gate_px, between_keyframes=between)
     tr = Tracker(CountingFrontend(), CAM, StereoConfig(), cfg)
     results = _run(tr, frames)
     kf_pose = {}
     prev = None
     for r in results:
-        assert r.disparity is not None and r.disparity.shape == (CAM.height, CAM.width)
-        assert {"extract", "depth", "total"} <= set(r.timings_ms)
+        measured = between == "match" or r.keyframe is not None    # flow: only keyframes are measured in full
+        if measured:
+            assert r.disparity is not None and r.disparity.shape == (CAM.height, CAM.width)
+            assert {"extract", "depth", "total"} <= set(r.timings_ms)
+        else:
+            assert r.disparity is None and {"flow", "total"} <= set(r.timings_ms) and "extract" not in r.timings_ms
         if r.keyframe is not None:
             k = r.keyframe
             kf_pose[k.id] = k.T_w_c
@@ -122,7 +128,7 @@ def test_frame_results_and_keyframes_are_consistent(sequence, gate_px):
             else:
                 assert k.prev_kf_id is None
             prev = k
-        else:
+        elif measured:
             assert {"match", "pnp"} <= set(r.timings_ms)
         np.testing.assert_allclose(kf_pose[r.ref_kf_id] @ r.T_kf_c, r.T_w_c, atol=1e-9)
 
@@ -160,10 +166,12 @@ def test_long_outage_renews_the_keyframe_at_the_motion_model_pose(sequence):
 
 def test_failure_against_the_keyframe_is_recovered_against_the_previous_frame(sequence):
     """A keyframe policy that never asks for keyframes and a high inlier floor: the keyframe goes
-    stale, the previous frame still tracks, and that renews the keyframe (no failure counted)."""
+    stale, the previous frame still tracks, and that renews the keyframe (no failure counted).
+    (Matching every frame: a frame tracked by flow has no features to recover against.)"""
     frames, gt = sequence
     cfg = OdometryConfig(min_inliers=120, kf_min_tracked_ratio=0.0, kf_min_inliers=0, kf_max_parallax=1.0,
-                         kf_max_translation_m=100.0, kf_max_rotation_deg=180.0, kf_max_interval_s=100.0)
+                         kf_max_translation_m=100.0, kf_max_rotation_deg=180.0, kf_max_interval_s=100.0,
+                         between_keyframes="match")
     tr = Tracker(CountingFrontend(), CAM, StereoConfig(), cfg)
     results = _run(tr, frames[:12])
     assert tr.stats["recovered"] >= 2
@@ -208,12 +216,14 @@ def test_frame_interval_mode_tracks_every_kth_frame_and_each_is_a_keyframe(seque
     assert pose_error(gt[N - 2], done2[-1].T_w_c)[0] < 0.08      # 0.3 m steps: fewer inliers per keyframe
 
 
-def test_keypoint_stereo_mode_extracts_pairs_once_and_tracks(sequence):
+@pytest.mark.parametrize("between", ["flow", "match"])
+def test_keypoint_stereo_mode_extracts_pairs_once_and_tracks(sequence, between):
     frames, gt = sequence
     fe = CountingFrontend()
-    tr = Tracker(fe, CAM, StereoConfig(method="keypoints"), OdometryConfig())
+    tr = Tracker(fe, CAM, StereoConfig(method="keypoints"), OdometryConfig(between_keyframes=between))
     results = _run(tr, frames)
-    assert fe.n_pair == N and fe.n_extract == 0
+    n_kf = sum(r.keyframe is not None for r in results)
+    assert fe.n_pair == (N if between == "match" else n_kf) and fe.n_extract == 0
     assert all(r.disparity is None for r in results)
     assert all(r.status in ("init", "ok") for r in results)
     assert pose_error(gt[-1], results[-1].T_w_c)[0] < 0.15
@@ -447,7 +457,10 @@ def test_anchored_reobservations_do_not_drift_with_track_age():
     frames, poses, depths = _render(forest_like_scene(2), 24)
     med = {}
     for on in (False, True):
-        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_refine=on))
+        # the re-measurement runs at keyframes alone; matching every frame gives this short
+        # sequence more keyframes, and so older tracks, than the flow's keyframe cadence
+        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_refine=on,
+                                                                           between_keyframes="match"))
         results = _run(tr, frames)
         assert all(r.ok for r in results)
         by_age = _errors_by_track_age(results, poses, depths)
@@ -472,7 +485,8 @@ def test_failed_anchored_remeasurements_end_their_tracks_when_asked(monkeypatch)
     frames, _, _ = _render(forest_like_scene(2), 14)
     kept_with_depth = {}
     for mode in ("keep", "end"):
-        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_failed=mode))
+        tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(anchor_failed=mode,
+                                                                           between_keyframes="match"))
         results = _run(tr, frames)
         assert all(r.ok for r in results)
         kfs = {r.keyframe.id: r.keyframe for r in results if r.keyframe is not None}
@@ -487,3 +501,22 @@ def test_failed_anchored_remeasurements_end_their_tracks_when_asked(monkeypatch)
     # re-measurement was tried and failed: "end" hands none of them on, "keep" hands them all on
     assert kept_with_depth["end"] == 0
     assert kept_with_depth["keep"] >= 50
+
+
+def test_flow_follows_a_known_shift_and_drops_tracks_that_do_not_come_back():
+    """A smooth random texture shifted by (3.4, -1.7) px: flow finds the shift to a few hundredths
+    of a pixel; a point whose neighbourhood is replaced by other texture in the second image, or
+    that leaves it, is dropped by the forward-backward check or the border test."""
+    rng = np.random.default_rng(0)
+    big = cv2.GaussianBlur(rng.uniform(0, 255, (260, 340)).astype(np.float32), (0, 0), 2.0)
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX)
+    M = np.float32([[1, 0, 3.4], [0, 1, -1.7]])
+    a = big[30:230, 20:320].astype(np.uint8)
+    b = cv2.warpAffine(big, M, (340, 260), flags=cv2.INTER_CUBIC)[30:230, 20:320].astype(np.uint8)
+    b[90:130, 140:180] = rng.integers(0, 255, (40, 40), dtype=np.uint8)    # a "leaf" moved in
+    uv = np.array([[60.0, 50.0], [200.0, 150.0], [100.0, 160.0], [157.0, 112.0], [298.5, 100.0]])
+    q, ok = flow_track(a, b, uv, 21, 3, 1.0)
+    assert ok[:3].all() and not ok[3] and not ok[4]
+    np.testing.assert_allclose(q[:3] - uv[:3], [[3.4, -1.7]] * 3, atol=0.05)
+    q0, ok0 = flow_track(a, b, np.zeros((0, 2)), 21, 3, 1.0)
+    assert q0.shape == (0, 2) and ok0.shape == (0,)
