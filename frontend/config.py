@@ -29,9 +29,7 @@ class FeaturesConfig(_Strict):
 
 
 class StereoConfig(_Strict):
-    # "sgbm" measured better than "keypoints" on the synthetic forest (tools/eval_stereo_depth.py,
-    # loop seed 0, 480x300, 6 frames, aliked+lightglue): 90 % vs 67 % of keypoints with depth,
-    # median disparity error 0.21 vs 0.31 px (orb+bf: 79 % vs 33 %, 0.28 vs 0.63 px)
+    # "sgbm": more keypoints with depth and smaller disparity errors than "keypoints" (docs/experiments.md)
     method: Literal["sgbm", "keypoints"] = "sgbm"
     num_disparities: int = 96
     min_disparity: int = 0
@@ -50,26 +48,16 @@ class StereoConfig(_Strict):
     subpixel_max_spread_px: float = 1.0     # SGBM at keypoints: max spread of the 4 disparities interpolated
     refine_subpixel: bool = True            # SGBM at keypoints: refine the disparity by 1-D Lucas-Kanade
     refine_window_px: int = Field(11, ge=3) # Lucas-Kanade window (odd)
-    # SGBM at keypoints: then refine it once more with the left patch sheared by the disparity plane
-    # fitted around the keypoint (a square window on the ground, whose disparity grows downwards,
-    # came out 0.04 px too near at 3-6 m on the synthetic forest; sheared: 0.001 px, and the
-    # median |error| fell from 0.15 to 0.06 px; frontend/anchored.py)
+    # SGBM at keypoints: refine again with the left patch sheared by the local disparity plane (unbiased on ground)
     refine_plane: bool = True
     plane_window_px: int = Field(13, ge=3)  # disparity-plane fit window (odd)
-    # SGBM at keypoints: no depth where less than this share of the plane window's disparities lie
-    # on the keypoint's surface: a window across a depth edge (trunk against background) mixes two
-    # surfaces: on loop800, keypoints with a share of 0.3-0.6 / 0.6-0.8 / 0.8-0.95 / above had
-    # disparities off by 0.84 / 0.46 / 0.23 / 0.06 px (median |error|). 0.8 left the loop test's
-    # verification too few near stereo inliers (6-18 where 0 gives 18-31); 0.7 gives 12-24.
-    # 0 = keep them all
+    # SGBM at keypoints: no depth below this same-surface share of the window (depth edges); 0.8 starves loop checks
     min_surface_share: float = Field(0.7, ge=0, le=1)
 
 
 class OdometryConfig(_Strict):
     mode: Literal["keyframe", "frame_interval"] = "keyframe"   # frame_interval: frame-to-frame, each a keyframe
-    # how frames between keyframes are tracked: "flow" follows the keyframe's keypoints by pyramidal
-    # Lucas-Kanade (a few ms; the learned extractor and matcher run only at keyframes, and wherever
-    # the flow fails), "match" extracts and matches learned features on every frame
+    # between keyframes: "flow" (LK of the keyframe's keypoints, a few ms) or "match" (learned features every frame)
     between_keyframes: Literal["flow", "match"] = "flow"
     flow_window_px: int = Field(21, ge=5)    # pyramidal LK window between consecutive frames (odd)
     flow_levels: int = Field(3, ge=0)        # pyramid levels above the full image
@@ -84,23 +72,13 @@ class OdometryConfig(_Strict):
     # a new keyframe's matches to the previous keyframe that reach the back end: PnP inliers plus
     # the matches within this many pixels of the tracked pose (0 = PnP inliers only)
     kf_assoc_gate_px: float = Field(3.0, ge=0)
-    # refine each matched keypoint of the current frame by Lucas-Kanade tracking of the reference
-    # keypoint's patch (the detector's position moves on the surface with the viewpoint: PnP
-    # translations came out about 0.25 % short, see tools/track_bias.py); a new keyframe keeps the
-    # refined positions of its associated keypoints, so a landmark's observations follow one patch
+    # LK-track matched keypoints from the reference patch: detector positions slide and shortened PnP translations
     refine_tracks: bool = True
     track_refine_window_px: int = Field(11, ge=3)   # Lucas-Kanade window (odd)
     track_refine_max_px: float = Field(2.0, gt=0)   # a refinement moving the keypoint further is discarded
-    # a new keyframe's keypoints that continue a track are measured against the track's first
-    # keyframe patch, warped by the homography of the surface plane fitted to that keyframe's
-    # disparity map (frontend/anchored.py): the observations of a landmark then have independent
-    # errors instead of the drift of a chain of patch-to-patch tracks (needs refine_tracks)
+    # re-measure continued tracks on the first keyframe's plane-warped patch: errors do not chain (needs refine_tracks)
     anchor_refine: bool = True
-    # a keypoint whose anchored re-measurement fails: "keep" its chained position as the track's
-    # next observation, or "end" the track there (the keypoint starts a new landmark and anchor).
-    # loop800 (tools/backend_replay.py --truth): with "keep" the observations five or more
-    # keyframes into a track were -0.19 px off along the flow, with "end" -0.05 px; local BA
-    # removed 11 instead of 36 outliers per keyframe and the BA-only ATE fell from 0.021 to 0.013 m
+    # failed anchored re-measurement: "end" its track (new landmark) or "keep" its chained, biased position
     anchor_failed: Literal["keep", "end"] = "end"
     anchor_plane_window_px: int = Field(13, ge=3)   # disparity-plane fit window (odd)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
