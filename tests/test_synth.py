@@ -1,4 +1,4 @@
-"""Synthetic forest: same seed same bytes, BotanicGarden bag layout, self-consistent ground truth
+"""Synthetic forest: same seed same bytes (one render process or two), BotanicGarden bag layout, self-consistent ground truth
 (scan points land at the ray-cast depth of the rendered frames), textured images, revisits."""
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _sha(path) -> str:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     a = synthesize(tmp_path_factory.mktemp("a"), "forest", **ARGS, **OPTS)
-    b = synthesize(tmp_path_factory.mktemp("b"), "forest", **ARGS, **OPTS)
+    b = synthesize(tmp_path_factory.mktemp("b"), "forest", **ARGS, **OPTS, workers=2)   # two render processes
     return a, b
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import time
 from pathlib import Path
 
 
@@ -14,6 +16,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from forestslam.pipeline import run_sequence
     from forestslam.synth import synthesize
 
+    t_start = time.perf_counter()
     out = Path(args.out)
     data = out / "data"
     bag = data / f"{args.name}.bag"
@@ -22,7 +25,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     have = json.loads(meta.read_text()) if meta.is_file() else {}
     if not bag.exists() or any(have.get(k) != v for k, v in want.items()):
         print(f"rendering the synthetic forest: {args.frames} frames, {args.trajectory}, scale {args.scale} ...")
-        synthesize(data, args.name, args.frames, args.trajectory, args.seed, args.scale, progress=True)
+        synthesize(data, args.name, args.frames, args.trajectory, args.seed, args.scale, progress=True,
+                   workers=os.cpu_count() or 1)
     else:
         print(f"using the rendered sequence {bag}")
     overrides = list(args.set or [])
@@ -33,6 +37,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     metrics = run_sequence(cfg, bag, run_dir, progress=True)
     print()
     print_summary(metrics, run_dir)
+    print(f"demo finished in {time.perf_counter() - t_start:.0f} s")
     return 0
 
 
@@ -40,10 +45,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="render the embedded synthetic forest and run the full pipeline on it")
     p.add_argument("--out", "-o", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--name", default="forest_loop")
-    p.add_argument("--frames", type=int, default=400)
+    # 380 frames: one 30 m circuit and 6 m of it again, so that loop closing has a revisit to find
+    p.add_argument("--frames", type=int, default=380)
     p.add_argument("--trajectory", default="loop", choices=["loop", "figure8", "straight"])
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--scale", type=float, default=0.5)
+    # 240x150: the rendering of the bag and the run together take minutes on two cores
+    p.add_argument("--scale", type=float, default=0.25)
     p.add_argument("--features", help="feature front end (default from configs/synthetic.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_demo)

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from forestslam.synth import synthesize
 
     res = synthesize(args.out, args.name, args.frames, args.trajectory, args.seed, args.scale,
-                     blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress)
+                     blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress,
+                     workers=args.workers)
     meta = res["meta"]
     w, h = meta["image_size"]
     t = res["timing_s"]["frames"] / max(meta["frames"], 1)
@@ -41,5 +43,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="horizontal motion blur kernel size applied to both images (default 0 = none)")
     p.add_argument("--exposure-jitter", type=float, default=0.0, metavar="G",
                    help="per-frame auto-exposure gain in [1-G, 1+G], slightly different per camera (default 0)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="processes rendering frames (default: one per CPU core); the bytes do not depend on it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)

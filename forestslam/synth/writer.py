@@ -28,6 +28,35 @@ log = logging.getLogger(__name__)
 
 GENERATOR = "forestslam.synth/1"
 
+_worker_world: ForestWorld | None = None
+
+
+def _init_render_worker(world_args: tuple, world_kwargs: dict) -> None:
+    global _worker_world
+    _worker_world = ForestWorld(*world_args, **world_kwargs)
+
+
+def _render_in_worker(job: tuple[int, int, float]) -> tuple[np.ndarray, np.ndarray]:
+    i, blur, exposure_jitter = job
+    return _worker_world.render(i, blur=blur, exposure_jitter=exposure_jitter)
+
+
+def _rendered_frames(world: ForestWorld, world_args: tuple, world_kwargs: dict, frames: int, blur: int,
+                     exposure_jitter: float, workers: int):
+    """(left, right) of every frame in order; with `workers` > 1 rendered by that many processes,
+    each with its own copy of the world (a frame's noise is seeded by its index, so the images are
+    the same bytes either way)."""
+    if workers <= 1:
+        for i in range(frames):
+            yield world.render(i, blur=blur, exposure_jitter=exposure_jitter)
+        return
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")     # the parent may hold threads (Open3D, torch): never fork them
+    kwargs = {**world_kwargs, "nthreads": 1}
+    with ctx.Pool(workers, initializer=_init_render_worker, initargs=(world_args, kwargs)) as pool:
+        yield from pool.imap(_render_in_worker, ((i, blur, exposure_jitter) for i in range(frames)), chunksize=2)
+
 
 def write_point_cloud_ply(path: str | os.PathLike, points: np.ndarray, colors_u8: np.ndarray) -> None:
     """Binary PLY with colours via Open3D, written atomically."""
@@ -44,11 +73,12 @@ def write_point_cloud_ply(path: str | os.PathLike, points: np.ndarray, colors_u8
 def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: str = "loop", seed: int = 0,
                scale: float = 0.5, blur: int = 0, exposure_jitter: float = 0.0, progress: bool = True, *,
                still_s: float = 1.0, map_spacing: float = 0.05, map_radius: float = 15.0,
-               map_max_height: float = 8.0, nthreads: int = 0) -> dict[str, Any]:
+               map_max_height: float = 8.0, nthreads: int = 0, workers: int = 1) -> dict[str, Any]:
     """Render `frames` stereo pairs of a synthetic forest and write the sequence files (see module doc).
 
     `still_s` (stationary start), `map_*` (ground-truth scan density, reach and height)
-    and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks. Returns the written
+    and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks; `workers` > 1 renders
+    the frames in that many processes (the shading is single-threaded numpy). Returns the written
     paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `meta_file`) and the metadata (`meta`)."""
     from tqdm import tqdm
 
@@ -69,7 +99,8 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     dataset = load_config(config_path("botanic_garden.yaml")).dataset
 
     t_start = time.perf_counter()
-    world = ForestWorld(frames, trajectory, seed, scale, still_s=still_s, nthreads=nthreads)
+    world_args, world_kwargs = (frames, trajectory, seed, scale), {"still_s": still_s, "nthreads": nthreads}
+    world = ForestWorld(*world_args, **world_kwargs)
     world.scene  # noqa: B018 -- build the scene now, for the timing below
     calib = world.calibration
     t_world = time.perf_counter() - t_start
@@ -89,8 +120,9 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     t_map = time.perf_counter() - t0
 
     def frame_stream():
-        for i in tqdm(range(frames), desc=f"synth {name}", unit="frame", disable=not progress):
-            left, right = world.render(i, blur=blur, exposure_jitter=exposure_jitter)
+        images = _rendered_frames(world, world_args, world_kwargs, frames, blur, exposure_jitter, workers)
+        for i, (left, right) in tqdm(enumerate(images), total=frames, desc=f"synth {name}", unit="frame",
+                                     disable=not progress):
             yield float(world.stamps[i]), left, right
 
     gt_stream = ((float(t), T) for t, T in zip(world.gt_stamps, world.gt_T_w_body))

@@ -1,0 +1,139 @@
+#!/usr/bin/env python
+"""Speed and accuracy of the whole pipeline in one table: for each front end and image scale,
+`forest-slam run` (loop closing and mapping on) on a rendered forest sequence, then frames/s,
+the real-time factor (frames/s over the camera rate), per-stage milliseconds (median / p95),
+peak memory and the ATE of every trajectory.
+
+    .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
+    .venv/bin/python tools/bench_pipeline.py --features orb+bf aliked+lightglue --scales 0.5 1.0
+    .venv/bin/python tools/bench_pipeline.py --bag data/loop800.bag --set odometry.between_keyframes=match
+
+Sequences are rendered once into --data (`forest-slam synth`) and reused. Each run is its own
+process (peak RSS is that process's), writing into --out/<sequence>-<features>-<scale>.
+Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGES = [("track_ms", "track"), ("frontend_flow_ms", "flow"), ("frontend_extract_ms", "extract"),
+          ("frontend_match_ms", "match"), ("frontend_depth_ms", "depth"), ("local_ba_total_ms", "local BA"),
+          ("loop_total_ms", "loop"), ("map_insert_ms", "map insert")]
+
+
+def forest_slam() -> list[str]:
+    exe = Path(sys.executable).with_name("forest-slam")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "forestslam.cli"]
+
+
+def render(data: Path, name: str, args: argparse.Namespace, scale: float) -> Path:
+    bag = data / f"{name}.bag"
+    if not (data / f"{name}.meta.json").is_file():
+        cmd = forest_slam() + ["synth", "--out", str(data), "--name", name, "--frames", str(args.frames),
+                               "--trajectory", args.trajectory, "--seed", str(args.seed), "--scale", str(scale)]
+        if args.blur:
+            cmd += ["--blur", str(args.blur)]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return bag
+
+
+def run_one(bag: Path, out: Path, features: str, overrides: list[str]) -> tuple[dict, float]:
+    if out.exists():
+        shutil.rmtree(out)
+    cmd = forest_slam() + ["run", "--config", str(ROOT / "configs" / "synthetic.yaml"), "--bag", str(bag),
+                           "--out", str(out), "--features", features]
+    for o in overrides:
+        cmd += ["--set", o]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    return json.loads((out / "metrics.json").read_text()), wall
+
+
+def row(name: str, features: str, m: dict, wall: float, fps_camera: float) -> dict:
+    t = m.get("timings", {})
+    r = {"sequence": name, "features": features, "frames": m.get("frames"), "keyframes": m.get("keyframes"),
+         "fps": t.get("fps"), "rt_factor": (t.get("fps") or 0.0) / fps_camera, "wall_s": wall,
+         "peak_rss_mb": m.get("peak_rss_mb")}
+    for key, label in STAGES:
+        s = t.get(key) or {}
+        r[label] = (s.get("median"), s.get("p95"))
+    for traj in ("odometry", "ba", "slam"):
+        r[f"ate_{traj}_m"] = ((m.get("trajectories") or {}).get(traj) or {}).get("ate_rmse_m")
+    lp = m.get("loop") or {}
+    r["loops"] = lp.get("accepted")
+    return r
+
+
+def fmt(v, nd=1) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, tuple):
+        return "/".join(fmt(x, 0) for x in v)
+    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+def table(rows: list[dict]) -> str:
+    cols = ["sequence", "features", "frames", "keyframes", "fps", "rt_factor"] + [s for _, s in STAGES] + \
+        ["peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
+    head = ["sequence", "features", "frames", "kf", "frames/s", "x real time"] + \
+        [f"{s} ms (med/p95)" for _, s in STAGES] + ["peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for r in rows:
+        vals = []
+        for c in cols:
+            nd = 4 if c.startswith("ate_") else (2 if c in ("fps", "rt_factor") else 0)
+            vals.append(fmt(r.get(c), nd))
+        lines.append("| " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--features", nargs="+", default=["aliked+lightglue"])
+    p.add_argument("--scales", nargs="+", type=float, default=[0.5], help="0.5 = 480x300, 1.0 = 960x600")
+    p.add_argument("--bag", type=Path, help="an existing bag instead of rendering (its own scale)")
+    p.add_argument("--frames", type=int, default=400)
+    p.add_argument("--trajectory", default="loop", choices=["loop", "figure8", "straight"])
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--blur", type=int, default=0)
+    p.add_argument("--data", type=Path, default=Path("out/bench/data"))
+    p.add_argument("--out", type=Path, default=Path("out/bench/runs"))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--json", type=Path, help="also write the rows as JSON")
+    args = p.parse_args()
+
+    args.data.mkdir(parents=True, exist_ok=True)
+    rows = []
+    if args.bag:
+        sequences = [(args.bag.stem, args.bag)]
+    else:
+        sequences = []
+        for scale in args.scales:
+            name = f"{args.trajectory}{args.frames}-s{args.seed}-x{scale:g}" + (f"-blur{args.blur}" if args.blur else "")
+            sequences.append((name, render(args.data, name, args, scale)))
+    for name, bag in sequences:
+        meta_file = bag.with_name(bag.stem + ".meta.json")
+        fps_camera = json.loads(meta_file.read_text()).get("fps", 10.0) if meta_file.is_file() else 10.0
+        for features in args.features:
+            out = args.out / f"{name}-{features}"
+            m, wall = run_one(bag, out, features, args.set)
+            rows.append(row(name, features, m, wall, fps_camera))
+            print(f"{name} {features}: {rows[-1]['fps']:.2f} frames/s, ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
+                  file=sys.stderr)
+    print(table(rows))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
