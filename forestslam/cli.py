@@ -10,6 +10,7 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
 
 # module name in forestslam.commands, in the order `--help` lists them
 COMMANDS = ["synth", "run", "eval", "map_eval", "match_eval", "ablate", "leaderboard", "weights", "demo", "info"]
@@ -21,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Stereo visual SLAM for forests: learned features, GTSAM bundle adjustment, "
                     "loop closure, Open3D maps, BotanicGarden-protocol evaluation.")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error (default: one line)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
@@ -46,10 +48,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except user_error_types() as e:
+        if args.debug:
+            traceback.print_exc()
         print(f"forest-slam {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a file or folder the system refused (permissions, disk full, ...)
+        if args.debug:
+            traceback.print_exc()
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"forest-slam {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        if args.debug:
+            traceback.print_exc()
+        print(f"forest-slam {args.command}: interrupted; no output folder was completed", file=sys.stderr)
         return 130
 
 

@@ -14,5 +14,7 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from forestslam.trajectory import TrajectoryError
     from frontend.features.base import FeatureFrontendError
     from frontend.weights import WeightsError
+    from mapping.fusion import MapFileError
 
-    return (UserError, ConfigError, CalibrationError, TrajectoryError, WeightsError, FeatureFrontendError)
+    return (UserError, ConfigError, CalibrationError, TrajectoryError, WeightsError, FeatureFrontendError,
+            MapFileError)

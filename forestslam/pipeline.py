@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from forestslam.calibration import StereoCalibration
-from forestslam.config import Config, dump_config, read_yaml, CalibrationConfig
+from forestslam.config import CalibrationConfig, Config, dump_config, load_calibration_dict
 from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory
 from frontend.geometry import inv_T
@@ -64,8 +64,7 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | None = None) -> StereoCalibration | None:
     """Calibration from an explicit file, else the config, else `<stem>.calib.yaml` beside the sequence."""
     if calibration_file is not None:
-        data = read_yaml(calibration_file)
-        return StereoCalibration.from_config(CalibrationConfig.model_validate(data.get("calibration", data)))
+        return StereoCalibration.from_config(CalibrationConfig.model_validate(load_calibration_dict(calibration_file)))
     if cfg.calibration is not None:
         return StereoCalibration.from_config(cfg.calibration)
     return None  # the sequence reader looks beside the bag
@@ -111,11 +110,12 @@ class _FrameRecord:
     ref_kf_id: int | None
     T_kf_c: np.ndarray | None
     status: str
+    ok: bool = True
 
     @classmethod
     def from_result(cls, res: FrameResult) -> "_FrameRecord":
         return cls(res.index, res.stamp, res.T_w_c.copy(), res.ref_kf_id,
-                   None if res.T_kf_c is None else res.T_kf_c.copy(), res.status)
+                   None if res.T_kf_c is None else res.T_kf_c.copy(), res.status, bool(res.ok))
 
 
 @dataclass
@@ -165,12 +165,21 @@ def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, closer, cfg: 
 
 
 def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
-                 calibration_file: str | os.PathLike | None = None) -> dict[str, Any]:
-    """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`."""
+                 calibration_file: str | os.PathLike | None = None, overwrite: bool = False,
+                 atomic: bool = True) -> dict[str, Any]:
+    """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`.
+
+    With `atomic` (the default) the run is written into a temporary folder beside `out` and
+    renamed onto it when complete (forestslam.runfolder): a folder holding an earlier run is
+    refused unless `overwrite`; a failed or interrupted run leaves `out` as it was. `atomic=False`
+    writes straight into `out` (for sweeps, whose study folder is atomic as a whole)."""
+    from forestslam.runfolder import check_output_folder, output_folder
     from forestslam.sequence import open_sequence
 
     bag = Path(bag)
     out = Path(out)
+    if atomic:
+        check_output_folder(out, overwrite)
     # bad input (sequence, calibration, weights) fails here, before anything in `out` is touched
     calib = find_calibration(cfg, bag, Path(calibration_file) if calibration_file else None)
     seq = open_sequence(bag, cfg.dataset, calibration=calib)
@@ -178,14 +187,47 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
         raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
                         f"or put {bag.stem}.calib.yaml beside the bag")
     fe = _make_frontend(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "config.yaml", dump_config(cfg))
-    with _RunLog(out / "run.log"):
+    if not atomic:
+        return _run_logged(cfg, seq, fe, bag, out, progress, out)
+    with output_folder(out, overwrite, "run") as tmp:
+        metrics = _run_logged(cfg, seq, fe, bag, tmp, progress, out)
+    log.info("run written: %s", out)
+    return metrics
+
+
+def _run_logged(cfg: Config, seq, fe, bag: Path, folder: Path, progress: bool, out: Path) -> dict[str, Any]:
+    """`_run` into `folder` with config.yaml and run.log there; failures and interruptions are logged."""
+    folder.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(folder / "config.yaml", dump_config(cfg))
+    with _RunLog(folder / "run.log"):
         try:
-            return _run(cfg, seq, fe, bag, out, progress)
+            return _run(cfg, seq, fe, bag, folder, progress)
+        except KeyboardInterrupt:
+            log.error("run interrupted (SIGINT/KeyboardInterrupt); %s was not written, the partial outputs "
+                      "in %s are incomplete", out, folder)
+            raise
+        except UserError as e:
+            log.error("run failed: %s", e)
+            raise
         except Exception:
             log.exception("run failed")
             raise
+
+
+def check_tracking_health(stats: dict[str, Any], n_frames: int, n_failed: int, cfg: Config, bag: Path) -> None:
+    """A run whose tracking never initialised, or failed on more than `odometry.max_failed_fraction`
+    of its frames, is an error (UserError with the reason): its trajectory would not be a result."""
+    if n_frames == 0:
+        return
+    n_noinit = int(stats.get("not_initialised", 0))
+    if n_noinit >= n_frames:
+        raise UserError(f"{bag}: tracking never initialised: {n_noinit} of {n_frames} frames had fewer than "
+                        f"{cfg.odometry.min_inliers} stereo points (odometry.min_inliers); are the images "
+                        f"dark, blank or of the wrong topic?")
+    limit = cfg.odometry.max_failed_fraction
+    if n_failed > limit * n_frames:
+        raise UserError(f"{bag}: tracking failed on {n_failed} of {n_frames} frames ({100.0 * n_failed / n_frames:.0f} %, "
+                        f"more than odometry.max_failed_fraction = {limit:g}); the trajectory is not usable")
 
 
 def _make_frontend(cfg: Config):
@@ -301,6 +343,8 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     bar.close()
     if not state.frames:
         raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
+    check_tracking_health(dict(getattr(tracker, "stats", {})), len(state.frames),
+                          sum(1 for f in state.frames if not f.ok), cfg, bag)
 
     # --- final optimisation and trajectories ------------------------------------------------
     trajectories: dict[str, Trajectory] = {}
@@ -336,6 +380,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         "tracking": dict(getattr(tracker, "stats", {})),
         "best_trajectory": best,
         "unpaired": dict(getattr(seq, "stats", {})),
+        "stamp_gaps": list(getattr(seq, "stamp_gaps", [])),
     }
     if backend is not None:
         metrics["backend"] = backend.metrics()
@@ -465,10 +510,9 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
     from mapping.cloud import effective_max_depth
     from mapping.evaluate import evaluate_map, error_image
 
-    gt_pcd = o3d.io.read_point_cloud(str(gt_map))
-    gt_pts = np.asarray(gt_pcd.points)
-    if gt_pts.size == 0:
-        raise UserError(f"{gt_map}: ground-truth map has no points")
+    from mapping.fusion import read_ply
+
+    gt_pts = np.asarray(read_ply(gt_map, what="ground-truth map").points)
     res = {}
     for name, pcd in maps.items():
         traj = cam_traj[name]

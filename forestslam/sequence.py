@@ -180,7 +180,34 @@ class Sequence(abc.ABC):
         self.metadata["path_length_m"] = ref.path_length()
         self.metadata["gt_frames"] = len(ref)
 
+    def _find_stamp_gaps(self) -> None:
+        """Steps between selected frames longer than `max_gap_periods` frame periods (the median
+        step): logged, counted in `stats` (stamp_gaps, frames_in_gaps) and listed in `stamp_gaps`.
+        The tracker's motion model scales its prediction by the actual time step over a gap."""
+        self.stamp_gaps: list[dict[str, Any]] = []
+        self.stats["stamp_gaps"] = 0
+        self.stats["frames_in_gaps"] = 0
+        if len(self.stamps) < 3:
+            return
+        dt = np.diff(self.stamps)
+        period = float(np.median(dt))
+        if not period > 0:
+            return
+        for k in np.flatnonzero(dt > self.cfg.max_gap_periods * period):
+            missing = int(round(dt[k] / period)) - 1
+            self.stamp_gaps.append({"after_frame": int(k), "from_stamp": float(self.stamps[k]),
+                                    "to_stamp": float(self.stamps[k + 1]), "gap_s": float(dt[k]),
+                                    "periods": float(dt[k] / period), "frames_missing": missing})
+        if self.stamp_gaps:
+            self.stats["stamp_gaps"] = len(self.stamp_gaps)
+            self.stats["frames_in_gaps"] = sum(g["frames_missing"] for g in self.stamp_gaps)
+            log.warning("%s: %d stamp gap(s) longer than %.1f frame periods (%.4f s), about %d frames missing: %s",
+                        self.path, len(self.stamp_gaps), self.cfg.max_gap_periods, period,
+                        self.stats["frames_in_gaps"],
+                        ", ".join(f"after frame {g['after_frame']} ({g['gap_s']:.3f} s)" for g in self.stamp_gaps[:10]))
+
     def _finish_metadata(self, n_pairs: int) -> None:
+        self._find_stamp_gaps()
         self.metadata["n_pairs"] = int(n_pairs)
         self.metadata["n_frames"] = len(self)
         self.metadata["duration_s"] = float(self.stamps[-1] - self.stamps[0]) if len(self) else 0.0
@@ -226,12 +253,168 @@ def _reader_errors() -> tuple[type[BaseException], ...]:
     return errs
 
 
+def _own_errors() -> tuple[type[BaseException], ...]:
+    """Errors that already say what is wrong (passed on as they are, not as a damaged bag)."""
+    from forestslam.errors import user_error_types
+
+    return (SequenceError, *user_error_types())
+
+
+class CorruptChunk(Exception):
+    """A chunk of a ROS1 bag that cannot be read: its byte offset and why."""
+
+    def __init__(self, pos: int, reason: str) -> None:
+        super().__init__(f"corrupt chunk at byte {pos} ({reason})")
+        self.pos = pos
+        self.reason = reason
+
+
+def _why(err: BaseException) -> str:
+    text = str(err).strip()
+    return f"{type(err).__name__}: {text}" if text else f"malformed record, {type(err).__name__}"
+
+
+def _tolerant_reader1_class():
+    """A rosbags ROS1 reader that checks each chunk separately: an unreadable chunk (record
+    header, index or data) raises `CorruptChunk` naming its byte offset, or, with `skip`, is
+    recorded in `damaged` ({offset: reason}) with `lost` ({connection id: messages}) and skipped."""
+    from collections import defaultdict
+    from io import BytesIO
+    import heapq
+
+    from rosbags.interfaces import Connection
+    from rosbags.rosbag1 import Reader
+    from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
+
+    class TolerantReader1(Reader):
+        skip = False
+
+        def _bad(self, pos: int, err: BaseException) -> None:
+            if not self.skip:
+                raise CorruptChunk(pos, _why(err)) from None
+            if pos not in self.damaged:
+                self.damaged[pos] = _why(err)
+                log.warning("%s: skipping corrupt chunk at byte %d (%s)", self.path, pos, _why(err))
+
+        def open(self) -> None:  # as rosbags' Reader.open, with the per-chunk part guarded
+            self.damaged: dict[int, str] = {}
+            self.lost: dict[int, int] = defaultdict(int)
+            infos_ok = False
+            real_read_index = self.read_index_data
+            try:
+                import re
+
+                self.bio = self.path.open("rb")
+                magic = self.bio.readline().decode(errors="replace")
+                if not re.match(r"#ROSBAG V2.0\n", magic):
+                    from rosbags.rosbag1 import ReaderError
+
+                    raise ReaderError("not a ROS1 bag v2.0 (file magic is invalid)")
+                header = Header.read(self.bio, RecordType.BAGHEADER)
+                index_pos = header.get_uint64("index_pos")
+                conn_count = header.get_uint32("conn_count")
+                chunk_count = header.get_uint32("chunk_count")
+                if index_pos == 0:
+                    from rosbags.rosbag1 import ReaderError
+
+                    raise ReaderError("Bag is not indexed, reindex before reading.")
+                self.bio.seek(index_pos)
+                self.connections = [self.read_connection() for _ in range(conn_count)]
+                self.chunk_infos = [self.read_chunk_info() for _ in range(chunk_count)]
+                infos_ok = True
+                self.chunks = {}
+                indexes: dict[int, list] = defaultdict(list)
+                for info in self.chunk_infos:
+                    part: dict[int, list] = defaultdict(list)
+                    try:
+                        self.bio.seek(info.pos)
+                        self.chunks[info.pos] = self.read_chunk()
+                        for _ in range(len(info.connection_counts)):
+                            real_read_index(info.pos, part)
+                        for cid, n in info.connection_counts.items():
+                            if len(part.get(cid, ())) != n:
+                                raise ValueError(f"index lists {len(part.get(cid, ()))} messages of "
+                                                 f"connection {cid}, chunk info {n}")
+                    except Exception as e:  # noqa: BLE001 - any parse failure is a corrupt chunk
+                        self.chunks.pop(info.pos, None)
+                        self._bad(info.pos, e)
+                        for cid, n in info.connection_counts.items():
+                            self.lost[cid] += n
+                        continue
+                    for cid, entries in part.items():
+                        indexes[cid] += entries
+                self.indexes = {x.id: sorted(indexes[x.id]) for x in self.connections}
+                self.connections = [Connection(*x[0:5], len(self.indexes[x.id]), *x[6:]) for x in self.connections]
+            except CorruptChunk:
+                self._close_quietly()
+                raise
+            except Exception as e:
+                self._close_quietly()
+                where = "bag index (connections and chunk infos at the end of the file)" if not infos_ok else "bag"
+                from rosbags.rosbag1 import ReaderError
+
+                raise ReaderError(f"{where} is damaged: {_why(e)}") from None
+
+        def _close_quietly(self) -> None:
+            bio, self.bio = self.bio, None
+            if bio is not None:
+                bio.close()
+
+        def messages(self, connections=(), start=None, stop=None):
+            assert self.bio
+            if not connections:
+                connections = self.connections
+            connmap = {x.id: x for x in self.connections}
+            indexes = [self.indexes[x.id] for x in connections]
+            bad: set[int] = set(self.damaged)
+            for entry in heapq.merge(*indexes):
+                if start is not None and entry.time < start:
+                    continue
+                if stop is not None and entry.time >= stop:
+                    return
+                if entry.chunk_pos in bad:
+                    continue
+                try:
+                    if self.current_chunk[0] != entry.chunk_pos:
+                        self.current_chunk[1].close()
+                        self.current_chunk = (-1, BytesIO())
+                        ch = self.chunks[entry.chunk_pos]
+                        self.bio.seek(ch.datapos)
+                        raw = read_bytes(self.bio, ch.datasize)
+                        self.current_chunk = (entry.chunk_pos, BytesIO(ch.decompressor(raw)))
+                    chunk = self.current_chunk[1]
+                    chunk.seek(entry.offset)
+                    while True:
+                        header = Header.read(chunk)
+                        have = header.get_uint8("op")
+                        if have != RecordType.CONNECTION:
+                            break
+                        chunk.seek(read_uint32(chunk), 1)
+                    if have != RecordType.MSGDATA:
+                        raise ValueError(f"expected a message record at offset {entry.offset}, found op {have}")
+                    data = read_bytes(chunk, read_uint32(chunk))
+                    connection = connmap[header.get_uint32("conn")]
+                    t = header.get_time("time")
+                    if t != entry.time or connection.id not in connmap:
+                        raise ValueError(f"message at offset {entry.offset} does not match the index")
+                except Exception as e:  # noqa: BLE001
+                    self._bad(entry.chunk_pos, e)
+                    bad.add(entry.chunk_pos)
+                    continue
+                yield connection, entry.time, data
+
+    return TolerantReader1
+
+
 def _damaged(path: Path, err: BaseException, doing: str) -> SequenceError:
+    if isinstance(err, CorruptChunk):
+        return SequenceError(f"{path}: {err}; the file is damaged: copy it again from its source, or try "
+                             f"`rosbag reindex`; --skip-corrupt reads the rest and counts the frames lost")
     hint = ""
-    if path.suffix == ".bag" and "index" in str(err).lower():
-        hint = " (a ROS1 recording that was cut off can often be repaired with `rosbag reindex`)"
-    return SequenceError(f"{path}: cannot {doing} this bag, it is truncated or corrupt: "
-                         f"{type(err).__name__}: {err}{hint}")
+    if path.suffix == ".bag":
+        hint = (" (a ROS1 recording that was cut off or damaged can often be repaired with `rosbag reindex`, "
+                "or copy it again from its source)")
+    return SequenceError(f"{path}: cannot {doing} this bag, it is truncated or corrupt: {_why(err)}{hint}")
 
 
 def _raw_header_stamp_ns(raw: bytes | memoryview, is2: bool) -> int:
@@ -313,7 +496,12 @@ class BagSequence(Sequence):
         from rosbags.typesys import Stores, get_typestore
 
         default = get_typestore(Stores.ROS1_NOETIC if self.format == "ros1" else Stores.ROS2_HUMBLE)
-        return AnyReader([self.path], default_typestore=default)
+        reader = AnyReader([self.path], default_typestore=default)
+        if self.format == "ros1":
+            r1 = _tolerant_reader1_class()(self.path)
+            r1.skip = self.cfg.skip_corrupt
+            reader.readers = [r1]
+        return reader
 
     def _topic_listing(self, reader) -> str:
         by_topic: dict[str, list] = {}
@@ -341,10 +529,36 @@ class BagSequence(Sequence):
         try:
             with self._reader() as reader:
                 self._index_open(reader)
-        except SequenceError:
+                self._note_damage(reader)
+        except _own_errors():
             raise
-        except _reader_errors() as e:
+        except (CorruptChunk, *_reader_errors()) as e:
             raise _damaged(self.path, e, "read") from None
+        except Exception as e:  # noqa: BLE001 - rosbags asserts on some damaged records
+            raise _damaged(self.path, e, "read") from None
+
+    def _note_damage(self, reader) -> None:
+        """Count what skipped corrupt chunks cost (skip_corrupt): chunks, images per side, frames."""
+        r1 = reader.readers[0] if self.format == "ros1" else None
+        damaged = getattr(r1, "damaged", {})
+        if not damaged:
+            return
+        lost = getattr(r1, "lost", {})
+        cfg = self.cfg
+        per = {"left": 0, "right": 0}
+        for c in reader.connections:
+            for side, topic in (("left", cfg.left_topic), ("right", cfg.right_topic)):
+                if c.topic == topic:
+                    per[side] += int(lost.get(c.id, 0))
+        # images of skipped chunks whose index was still readable are not in `lost`: they show up as
+        # unpaired images; a lost frame is a stereo pair that is missing either image
+        frames_lost = max(per["left"], per["right"]) + max(self.stats.get("unpaired_left", 0),
+                                                           self.stats.get("unpaired_right", 0))
+        self.stats["corrupt_chunks"] = len(damaged)
+        self.stats["frames_lost_to_corruption"] = int(frames_lost)
+        self.metadata["corrupt_chunks"] = {int(k): v for k, v in sorted(damaged.items())}
+        log.warning("%s: skipped %d corrupt chunk(s) at byte(s) %s; about %d frames lost", self.path,
+                    len(damaged), ", ".join(str(k) for k in sorted(damaged)), frames_lost)
 
     def _index_open(self, reader) -> None:
         cfg = self.cfg
@@ -355,6 +569,10 @@ class BagSequence(Sequence):
         self.metadata["topics"] = topics
         if sum(d["count"] for d in topics.values()) == 0:
             raise SequenceError(f"{self.path}: the bag is empty (no messages; topics: {self._topic_listing(reader)})")
+        if cfg.left_topic == cfg.right_topic:
+            raise SequenceError(f"{self.path}: left and right topics are the same ({cfg.left_topic}); set "
+                                f"dataset.left_topic and dataset.right_topic to the two cameras' topics "
+                                f"(the bag has: {self._topic_listing(reader)})")
         lconns = self._conns(reader, cfg.left_topic, "left", True)
         rconns = self._conns(reader, cfg.right_topic, "right", True)
         gconns = self._conns(reader, cfg.gt_topic, "gt", False) if cfg.gt_topic else []
@@ -502,9 +720,9 @@ class BagSequence(Sequence):
                         nxt += 1
                     if nxt >= n:
                         return
-        except SequenceError:
+        except _own_errors():
             raise
-        except _reader_errors() as e:
+        except Exception as e:  # noqa: BLE001 - whatever a damaged record makes rosbags raise
             raise _damaged(self.path, e, f"read frame {nxt} of") from None
         if nxt < n:
             raise SequenceError(f"{self.path}: frame {nxt} (stamp {self.stamps[nxt]:.6f}) was indexed but not found "

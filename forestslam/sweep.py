@@ -66,7 +66,7 @@ def run_pipeline_task(task: SweepTask) -> dict[str, Any]:
     if task.bag is None:
         raise ValueError(f"task {task.name}: no bag given")
     cfg = config_from_dict(task.config or {}, f"<task {task.name}>")
-    metrics = run_sequence(cfg, Path(task.bag), Path(task.out_dir), progress=False)
+    metrics = run_sequence(cfg, Path(task.bag), Path(task.out_dir), progress=False, atomic=False)  # the study folder is atomic
     if task.kwargs.get("match_pictures"):
         mp = match_pictures(cfg, Path(task.bag), Path(task.out_dir) / "matches")
         if mp is not None:
@@ -263,8 +263,21 @@ def rows_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_study(out: Path, stem: str, md: str, data: Any, results: Sequence[SweepResult]) -> int:
-    """Write `<stem>.md` / `<stem>.json` (tables and runs) into `out`, print them; exit code 1 if a task failed."""
+def relocate_results(results: Sequence[SweepResult], tmp: Path, out: Path) -> list[SweepResult]:
+    """The results with paths under the temporary study folder `tmp` moved to `out` (its final name)."""
+    a, b = str(Path(tmp).resolve()), str(Path(out).resolve())
+
+    def mv(p: str | None) -> str | None:
+        return p if p is None or not p.startswith(a) else b + p[len(a):]
+
+    return [replace(r, out_dir=mv(r.out_dir), log_path=mv(r.log_path)) for r in results]
+
+
+def write_study(out: Path, stem: str, md: str, data: Any, results: Sequence[SweepResult],
+                shown: Path | None = None) -> int:
+    """Write `<stem>.md` / `<stem>.json` (tables and runs) into `out`, print them; exit code 1 if a task failed.
+
+    `shown`: the folder name to print (the final name when `out` is a temporary folder)."""
     import json
 
     from frontend.io import write_text_atomic
@@ -276,7 +289,7 @@ def write_study(out: Path, stem: str, md: str, data: Any, results: Sequence[Swee
         {"tables": data, "runs": [r.to_dict() for r in results]}, indent=2, default=str))
     print(md)
     print(runs, end="")
-    print(f"tables: {out / (stem + '.md')}")
+    print(f"tables: {(shown or out) / (stem + '.md')}")
     return 0 if all(r.ok for r in results) else 1
 
 

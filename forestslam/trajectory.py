@@ -20,6 +20,11 @@ class TrajectoryError(ValueError):
     pass
 
 
+TUM_COLUMNS = ("t", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+#: Largest |norm(q) - 1| a TUM quaternion may have.
+QUAT_NORM_TOL = 1e-3
+
+
 @dataclass
 class Trajectory:
     stamps: np.ndarray                 # (N,) seconds, increasing
@@ -93,7 +98,12 @@ class Trajectory:
         if not p.is_file():
             raise TrajectoryError(f"trajectory file not found: {p}")
         stamps, poses, header_frame = [], [], None
-        for n, line in enumerate(p.read_text().splitlines(), 1):
+        last_line = 0
+        try:
+            text = p.read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise TrajectoryError(f"{p}: cannot read this file as text ({e})") from None
+        for n, line in enumerate(text.splitlines(), 1):
             s = line.strip()
             if not s:
                 continue
@@ -108,6 +118,18 @@ class Trajectory:
                 vals = np.array([float(x) for x in parts])
             except ValueError:
                 raise TrajectoryError(f"{p}:{n}: not a number in {s!r}") from None
+            for col, v in zip(TUM_COLUMNS, vals):
+                if not np.isfinite(v):
+                    raise TrajectoryError(f"{p}:{n}: {'NaN' if np.isnan(v) else 'infinite value'} in {col}")
+            qn = float(np.linalg.norm(vals[4:8]))
+            if abs(qn - 1.0) > QUAT_NORM_TOL:
+                raise TrajectoryError(f"{p}:{n}: quaternion (qx qy qz qw) has norm {qn:.6g}, not 1 "
+                                      f"(within {QUAT_NORM_TOL:g})")
+            if stamps and not vals[0] > stamps[-1]:
+                what = "repeats" if vals[0] == stamps[-1] else "is before"
+                raise TrajectoryError(f"{p}:{n}: stamp {vals[0]:.9f} {what} the stamp {stamps[-1]:.9f} of line "
+                                      f"{last_line}; stamps must strictly increase")
+            last_line = n
             stamps.append(vals[0])
             poses.append(T_from_tum_row(vals[1:]))
         if not stamps:

@@ -96,6 +96,8 @@ class OdometryConfig(_Strict):
     # removed 11 instead of 36 outliers per keyframe and the BA-only ATE fell from 0.021 to 0.013 m
     anchor_failed: Literal["keep", "end"] = "end"
     anchor_plane_window_px: int = Field(13, ge=3)   # disparity-plane fit window (odd)
+    # a run in which more than this share of the frames failed (not tracked: bridged or lost) is an error
+    max_failed_fraction: float = Field(0.5, ge=0.0, le=1.0)
     min_inliers: int = 10                    # fewer PnP inliers: not chained (measured: blur 20 tracks better at 10 than 15)
     # keyframe policy (no per-sequence tuning)
     kf_min_tracked_ratio: float = 0.5        # new keyframe when the inliers fall below this fraction of the most this keyframe had

@@ -106,6 +106,42 @@ def find_weights(filename: str, weights_dir: str | os.PathLike | None = None) ->
     raise WeightsMissingError(missing_message([filename], dirs))
 
 
+def unreadable_reason(path: str | os.PathLike) -> str | None:
+    """Why a present weights file cannot be used before even unpickling it (None: it can be read)."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        with open(p, "rb") as f:
+            f.read(1)
+    except OSError as e:
+        return f"cannot read it: {e.strerror or e}"
+    if size == 0:
+        return "the file is empty (0 bytes; an interrupted download or copy?)"
+    return None
+
+
+def find_all_weights(filenames: list[str], weights_dir: str | os.PathLike | None = None) -> list[Path]:
+    """The paths of all `filenames` (see find_weights); every missing file is named in one
+    WeightsMissingError, every unreadable or empty one in one WeightsError, with the reason."""
+    dirs = search_dirs(weights_dir)
+    found: list[Path] = []
+    missing: list[str] = []
+    for name in filenames:
+        p = next((d / name for d in dirs if (d / name).is_file()), None)
+        if p is None:
+            missing.append(name)
+        else:
+            found.append(p)
+    if missing:
+        raise WeightsMissingError(missing_message(missing, dirs))
+    bad = [f"{p}: {why}" for p in found if (why := unreadable_reason(p))]
+    if bad:
+        raise WeightsError(f"weights file(s) cannot be used: {'; '.join(bad)}. Download them again "
+                           f"(`forest-slam weights download`) or copy them again; `forest-slam weights check` "
+                           f"shows what is there")
+    return found
+
+
 def sha256_of(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -123,7 +159,8 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, Any]:
     try:
         sd = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure with the file name
-        raise WeightsError(f"cannot read weights file {path}: {e}") from e
+        why = unreadable_reason(path) or (str(e).strip() or type(e).__name__)
+        raise WeightsError(f"cannot read weights file {path}: {why}") from e
     if not isinstance(sd, Mapping):
         raise WeightsError(f"weights file {path} does not hold a state dict (got {type(sd).__name__})")
     return dict(sd)

@@ -14,6 +14,7 @@ def add_sweep_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key for every run (repeatable)")
     p.add_argument("--out", "-o", type=Path, required=True, help="output folder (one run folder per task)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier study in --out (as a whole)")
     p.add_argument("--ray-address", help="Ray cluster address (default: a local Ray instance)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
     p.add_argument("--serial", action="store_true", help="run the tasks one after the other in this process")
@@ -48,7 +49,8 @@ def _split(text: str, what: str) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.sweep import SweepTask, ablation_tables, run_grid, task_config, write_study
+    from forestslam.runfolder import check_output_folder, output_folder
+    from forestslam.sweep import SweepTask, ablation_tables, relocate_results, run_grid, task_config, write_study
 
     bags = ([args.bag] if args.bag else []) + list(args.bags)
     if not bags:
@@ -68,15 +70,18 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--blur kernel sizes must be >= 0, got {blurs}")
     base = load_config(args.config, args.set).model_dump(mode="json")
     worst = max(blurs)
-    tasks = []
-    for bag, stem in zip(bags, stems):
-        for f in features:
-            for k in blurs:
-                cfg = task_config(base, [f"features.name={f}", f"degradation.blur_kernel={k}"])
-                tasks.append(SweepTask(name=f"{stem}/{f}/K{k}", out_dir=str(args.out / stem / f / f"blur{k}"),
-                                       params={"bag": stem, "features": f, "blur": k}, config=cfg,
-                                       bag=str(bag.resolve()),
-                                       kwargs={"match_pictures": k == worst and not args.no_match_pictures}))
-    results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
-    md, data = ablation_tables(results, features=features, blurs=blurs, trajectory=args.trajectory)
-    return write_study(args.out, "ablation", md, data, results)
+    check_output_folder(args.out, args.overwrite)
+    with output_folder(args.out, args.overwrite, "ablate") as tmp:
+        tasks = []
+        for bag, stem in zip(bags, stems):
+            for f in features:
+                for k in blurs:
+                    cfg = task_config(base, [f"features.name={f}", f"degradation.blur_kernel={k}"])
+                    tasks.append(SweepTask(name=f"{stem}/{f}/K{k}", out_dir=str(tmp / stem / f / f"blur{k}"),
+                                           params={"bag": stem, "features": f, "blur": k}, config=cfg,
+                                           bag=str(bag.resolve()),
+                                           kwargs={"match_pictures": k == worst and not args.no_match_pictures}))
+        results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
+        results = relocate_results(results, tmp, args.out)
+        md, data = ablation_tables(results, features=features, blurs=blurs, trajectory=args.trajectory)
+        return write_study(tmp, "ablation", md, data, results, shown=args.out)

@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", help="config YAML: eval settings, and calibration.T_body_cam to compare a "
                                     "left_camera trajectory with a body ground truth")
     p.add_argument("--out", help="folder for metrics.json, eval.md, the pictures and report.html")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier result in --out (as a whole)")
     p.add_argument("--json", action="store_true", help="print the table as JSON instead of markdown")
     p.set_defaults(func=run)
 
@@ -53,6 +54,10 @@ def run(args: argparse.Namespace) -> int:
     from forestslam.evaluation import evaluate_many, metrics_table_json, metrics_table_markdown
     from forestslam.trajectory import Trajectory
 
+    if args.out:
+        from forestslam.runfolder import check_output_folder
+
+        check_output_folder(args.out, args.overwrite)
     cfg = load_config(args.config) if args.config else None
     ecfg = cfg.eval if cfg else EvalConfig()
     gt = Trajectory.read_tum(args.gt)
@@ -82,13 +87,14 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         from forestslam.plots import write_standard_plots
         from forestslam.report import write_report
+        from forestslam.runfolder import output_folder
         from frontend.io import write_text_atomic
 
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        metrics = {"sequence": Path(args.gt).stem, "trajectories": {r.name: r.to_dict() for r in rows}}
-        write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
-        write_text_atomic(out / "eval.md", metrics_table_markdown(rows))
-        write_standard_plots(out, rows)
-        print(f"report: {write_report(out)}")
+        with output_folder(args.out, args.overwrite, "eval") as out:
+            metrics = {"sequence": Path(args.gt).stem, "trajectories": {r.name: r.to_dict() for r in rows}}
+            write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
+            write_text_atomic(out / "eval.md", metrics_table_markdown(rows))
+            write_standard_plots(out, rows)
+            write_report(out)
+        print(f"report: {Path(args.out) / 'report.html'}")
     return 0

@@ -10,7 +10,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.sequence import open_sequence
 
-    cfg = load_config(args.config, args.set)
+    cfg = load_config(args.config, list(args.set) + (["dataset.skip_corrupt=true"] if args.skip_corrupt else []))
     seq = open_sequence(args.bag, cfg.dataset)
     for k, v in seq.metadata.items():
         print(f"{k}: {v}")
@@ -28,4 +28,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bag", "-b", type=Path, required=True)
     p.add_argument("--config", "-c", type=Path)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--skip-corrupt", action="store_true",
+                   help="skip unreadable (corrupt) bag chunks and count the frames lost, instead of stopping")
     p.set_defaults(func=cmd_info)

@@ -36,6 +36,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--device", default=None, help="auto | cpu | cuda")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)")
     p.add_argument("--out", type=Path, default=None, help=f"folder for {JSON_NAME} and the PNGs (default: match_eval_<features>)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier result in --out (as a whole)")
     p.add_argument("--json", action="store_true", help="print the JSON instead of a table")
     p.set_defaults(func=run)
 
@@ -49,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.errors import UserError
     from forestslam.match_eval import average, evaluate_sequence
+    from forestslam.runfolder import check_output_folder, output_folder
     from forestslam.sequence import load_calibration_file, open_sequence
     from frontend.features import create_frontend
     from frontend.io import write_text_atomic
@@ -73,12 +75,25 @@ def run(args: argparse.Namespace) -> int:
         feat_cfg = feat_cfg.model_copy(update={"device": cfg.device})
     fe = create_frontend(feat_cfg)
     out = args.out or Path(f"match_eval_{cfg.features.name.replace('+', '_')}")
+    check_output_folder(out, args.overwrite)
+    seqs = [open_sequence(bag, cfg.dataset, calib) for bag in args.bag]   # bad input fails before any writing
+    with output_folder(out, args.overwrite, "match-eval") as tmp:
+        report, results = _evaluate(args, cfg, fe, seqs, tmp, out)
+    return _print(args, report, results, out)
+
+
+def _evaluate(args, cfg, fe, seqs, out: Path, final: Path):
+    """Evaluate every sequence, writing pictures and the JSON into `out` (named as `final` in the JSON)."""
+    from forestslam.match_eval import average, evaluate_sequence
+    from frontend.io import write_text_atomic
+
     results = []
-    for bag in args.bag:
-        seq = open_sequence(bag, cfg.dataset, calib)
+    for bag, seq in zip(args.bag, seqs):
         results.append(evaluate_sequence(seq, fe, n_pairs=args.pairs, threshold_px=args.threshold_px, step=args.step,
                                          degradation=cfg.degradation, min_translation_m=args.min_translation,
                                          n_images=args.images, image_dir=out, name=bag.name))
+        results[-1].images = [str(final / Path(im).relative_to(out)) if Path(im).is_relative_to(out) else im
+                              for im in results[-1].images]
     report = {"features": fe.name, "features_conf": {k: v for k, v in vars(fe.conf).items()},
               "device": fe.device, "threshold_px": args.threshold_px, "step": args.step,
               "blur_kernel": cfg.degradation.blur_kernel,
@@ -90,12 +105,17 @@ def run(args: argparse.Namespace) -> int:
                              "average": "equal-weight mean over sequences"},
               "sequences": [r.to_dict() for r in results], "average": average(results)}
     write_text_atomic(out / JSON_NAME, json.dumps(report, indent=2, default=str) + "\n")
+    return report, results
+
+
+def _print(args, report, results, out: Path) -> int:
+    fe_name, fe_device = report["features"], report["device"]
     if args.json:
         print(json.dumps({k: v for k, v in report.items() if k != "sequences"} |
                          {"sequences": [r.summary() for r in results]}, indent=2, default=str))
         return 0
-    print(f"features: {fe.name} ({fe.device})  threshold: {args.threshold_px:g} px  step: {args.step}"
-          + (f"  blur: {cfg.degradation.blur_kernel}" if cfg.degradation.blur_kernel > 1 else ""))
+    print(f"features: {fe_name} ({fe_device})  threshold: {args.threshold_px:g} px  step: {args.step}"
+          + (f"  blur: {report['blur_kernel']}" if report["blur_kernel"] > 1 else ""))
     print("| sequence | pairs | keypoints | matches | correct | precision | matching score | median error px |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:

@@ -20,6 +20,8 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", type=Path, help="calibration YAML (default: config, or <bag>.calib.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set features.max_keypoints=2048 (repeatable)")
+    p.add_argument("--skip-corrupt", action="store_true",
+                   help="skip unreadable (corrupt) bag chunks and count the frames lost, instead of stopping")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -38,6 +40,8 @@ def config_from_args(args: argparse.Namespace):
         overrides.append(f"dataset.max_frames={args.max_frames}")
     if args.device:
         overrides.append(f"device={args.device}")
+    if getattr(args, "skip_corrupt", False):
+        overrides.append("dataset.skip_corrupt=true")
     return load_config(args.config, overrides)
 
 
@@ -106,7 +110,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.bag.exists():
         raise UserError(f"sequence not found: {args.bag}")
     cfg = config_from_args(args)
-    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, calibration_file=args.calib)
+    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, calibration_file=args.calib,
+                           overwrite=args.overwrite)
     print_summary(metrics, args.out)
     return 0
 
@@ -115,7 +120,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run SLAM on a bag or image folder: trajectories, map, metrics, report",
                        description="Run the pipeline on one sequence and write everything into --out.")
     p.add_argument("--bag", "-b", type=Path, required=True, help="ROS1/ROS2 bag or image folder")
-    p.add_argument("--out", "-o", type=Path, required=True, help="output folder")
+    p.add_argument("--out", "-o", type=Path, required=True,
+                   help="output folder (written when the run is complete; an earlier run there is refused)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out (as a whole)")
     add_common_run_args(p)
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)

@@ -5,11 +5,44 @@ from __future__ import annotations
 import argparse
 
 
-def cmd_synth(args: argparse.Namespace) -> int:
+def _synthesize_atomic(args: argparse.Namespace) -> dict:
+    """`synthesize` into a temporary folder beside --out; the sequence's files (NAME.*) are moved
+    into --out only when all are written. Existing NAME.* files are refused unless --overwrite."""
+    import os
+    import shutil
+    from pathlib import Path
+
+    from forestslam.errors import UserError
+    from forestslam.runfolder import output_folder
     from forestslam.synth import synthesize
 
-    res = synthesize(args.out, args.name, args.frames, args.trajectory, args.seed, args.scale,
-                     blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder (choose a folder name)")
+    old = sorted(out.glob(f"{args.name}.*")) if out.is_dir() else []
+    if old and not args.overwrite:
+        raise UserError(f"--out {out}: sequence {args.name!r} is already there ({', '.join(p.name for p in old)}); "
+                        f"give --overwrite to replace it, or choose another --name")
+    staging = out.parent / f".{out.name}.{args.name}"
+    with output_folder(staging, overwrite=True, command="synth") as tmp:
+        res = synthesize(tmp, args.name, args.frames, args.trajectory, args.seed, args.scale,
+                         blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"--out {out}: cannot create the folder: {e.strerror or e}") from None
+        for p in old:
+            p.unlink()
+        for f in sorted(tmp.iterdir()):
+            if not f.name.startswith("."):
+                os.replace(f, out / f.name)
+    shutil.rmtree(staging, ignore_errors=True)
+    return {k: (out / Path(v).name if isinstance(v, (str, Path)) and Path(v).parent == tmp else v)
+            for k, v in res.items()}
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    res = _synthesize_atomic(args)
     meta = res["meta"]
     w, h = meta["image_size"]
     t = res["timing_s"]["frames"] / max(meta["frames"], 1)
@@ -42,4 +75,5 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--exposure-jitter", type=float, default=0.0, metavar="G",
                    help="per-frame auto-exposure gain in [1-G, 1+G], slightly different per camera (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of an earlier sequence NAME in --out")
     p.set_defaults(func=cmd_synth)

@@ -27,7 +27,7 @@ from torch import nn
 from frontend.features.base import FeatureFrontend, RawFeatures, cached_model, matches_from_pairs
 from frontend.features.superpoint import SuperPoint, detect_keypoints, sample_descriptors
 from frontend.types import Features, Matches
-from frontend.weights import find_weights, load_strict
+from frontend.weights import WeightsError, find_all_weights, load_strict
 
 log = logging.getLogger(__name__)
 
@@ -253,11 +253,17 @@ class SuperPointSuperGlue(FeatureFrontend):
         super().__init__(name, conf, device)
         c = self.conf
         wdir = getattr(c, "weights_dir", None)
-        sp_path = find_weights(c.superpoint_file, wdir)
-        sg_path = find_weights(f"superglue_{c.superglue_weights}.pth", wdir)
+        sp_path, sg_path = find_all_weights([c.superpoint_file, f"superglue_{c.superglue_weights}.pth"], wdir)
         log.info("superpoint+superglue weights: %s, %s", sp_path, sg_path)
-        self._superpoint = cached_model("superpoint", sp_path, device, lambda: load_superpoint(sp_path))
-        self._superglue = cached_model("superglue", sg_path, device, lambda: load_superglue(sg_path))
+        problems = []
+        for attr, key, path, load in (("_superpoint", "superpoint", sp_path, load_superpoint),
+                                      ("_superglue", "superglue", sg_path, load_superglue)):
+            try:
+                setattr(self, attr, cached_model(key, path, device, lambda: load(path)))
+            except WeightsError as e:
+                problems.append(str(e))
+        if problems:  # every unusable file at once
+            raise WeightsError("\n".join(problems))
 
     def _detect(self, images: list[np.ndarray]) -> list[RawFeatures]:
         c = self.conf
