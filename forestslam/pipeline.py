@@ -250,6 +250,12 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
              camera.height, cfg.features.name, cfg.mode)
 
+    gaps = list(getattr(seq, "stamp_gaps", []))
+    if gaps:  # the tracker's motion model scales its prediction by each gap's length (Tracker._predict)
+        log.warning("%d stamp gap(s) longer than %.1f frame periods, about %d frames missing: %s", len(gaps),
+                    cfg.dataset.max_gap_periods, sum(g["frames_missing"] for g in gaps),
+                    ", ".join(f"after frame {g['after_frame']} ({g['gap_s']:.3f} s)" for g in gaps[:10]))
+
     stereo_mode = cfg.mode == "stereo"
     if stereo_mode:
         from frontend.tracker import Tracker
@@ -430,7 +436,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         write_report(out)
     except Exception:  # the report is a view of what is written; a failure there must not lose the run
         log.exception("writing report.html failed")
-    log.info("run finished in %.1f s: %s", metrics["timings"]["total_s"], out)
+    log.info("run finished in %.1f s", metrics["timings"]["total_s"])
     return json.loads(json.dumps(metrics, default=_json_default))
 
 
