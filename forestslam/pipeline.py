@@ -178,8 +178,6 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
 
     bag = Path(bag)
     out = Path(out)
-    if atomic:
-        check_output_folder(out, overwrite)
     # bad input (sequence, calibration, weights) fails here, before anything in `out` is touched
     calib = find_calibration(cfg, bag, Path(calibration_file) if calibration_file else None)
     seq = open_sequence(bag, cfg.dataset, calibration=calib)
@@ -187,6 +185,8 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
         raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
                         f"or put {bag.stem}.calib.yaml beside the bag")
     fe = _make_frontend(cfg)
+    if atomic:
+        check_output_folder(out, overwrite)
     if not atomic:
         return _run_logged(cfg, seq, fe, bag, out, progress, out)
     with output_folder(out, overwrite, "run") as tmp:

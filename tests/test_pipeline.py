@@ -130,7 +130,8 @@ def test_superpoint_superglue_runs_the_whole_run_path_on_official_layout_weights
     torch.save(random_state_dict(official_superglue_shapes(), 2), weights / "superglue_outdoor.pth")
     cfg = load_config(config_path("synthetic.yaml"),
                       ["features.name=superpoint+superglue", f"features.weights_dir={weights}",
-                       "features.max_keypoints=256", "dataset.max_frames=6", "mapping.enabled=false"])
+                       "features.max_keypoints=256", "dataset.max_frames=6", "mapping.enabled=false",
+                       "odometry.max_failed_fraction=1.0"])   # random weights: tracking health is not the point
     out = tmp_path / "run"
     metrics = run_sequence(cfg, tiny_bag, out, progress=False)
     assert metrics["features"] == "superpoint+superglue" and metrics["frames"] == 6

@@ -83,7 +83,7 @@ def test_task_names_must_be_unique(tmp_path: Path):
 _DRIFT = {"orb+bf": 0.004, "aliked+lightglue": 0.0005}
 
 
-def _fake_run_sequence(cfg, bag, out, *, progress=False):
+def _fake_run_sequence(cfg, bag, out, *, progress=False, atomic=True):
     """A pipeline stand-in: drift grows with blur, faster for ORB; SuperPoint+SuperGlue has no weights."""
     from forestslam.errors import UserError
 
