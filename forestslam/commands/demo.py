@@ -34,7 +34,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         overrides.append(f"features.name={args.features}")
     cfg = load_config(config_path("synthetic.yaml"), overrides)
     run_dir = out / "run"
-    metrics = run_sequence(cfg, bag, run_dir, progress=True)
+    metrics = run_sequence(cfg, bag, run_dir, progress=True, overwrite=True)   # the demo replaces its own run
     print()
     print_summary(metrics, run_dir)
     print(f"demo finished in {time.perf_counter() - t_start:.0f} s")
