@@ -1,9 +1,13 @@
 """The batch run: one sequence in, an optimised trajectory, a map, metrics and a report out.
 
-Data flow (DESIGN.md): raw StereoFrame -> degradation (ablations) -> rectification -> Tracker
--> keyframes -> {back end (local BA), loop closing (-> loop factors, global optimisation),
-mapping (per-keyframe clouds)}; at the end the back end's poses re-anchor every frame, the
-map is fused, trajectories are evaluated against the ground truth and a report is written.
+The pipeline only connects the stages (DESIGN.md), each of which takes one packet:
+  Tracking      frontend.Tracker       StereoFrame -> FrameResult (+ Keyframe)
+  LocalMapping  backend.Backend        Keyframe -> local BA of the keyframe window
+  LoopClosing   loop.LoopCloser        Keyframe -> LoopConstraint (-> loop factors, global optimisation)
+  MapFusion     mapping.MapFusion      Keyframe -> keyframe cloud; keyframe poses -> fused map
+  Outputs       forestslam.outputs     trajectories, maps, metrics -> files in the run folder
+At the end the back end's poses re-anchor every frame (`anchored_trajectory`), and the
+trajectories are evaluated against the ground truth.
 
 Every run computes, from the same front-end output, the odometry-only baseline (the original
 Forest SLAM system), the BA-only trajectory (a second back end that never sees loops) and, with
@@ -12,7 +16,6 @@ loop closing on, the full SLAM trajectory.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import resource
@@ -29,37 +32,12 @@ from forestslam.config import CalibrationConfig, Config, dump_config, load_calib
 from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory
 from frontend.geometry import inv_T
+from forestslam import outputs
 from frontend.io import write_text_atomic
 from frontend.stats import summary
 from frontend.types import FrameResult, Keyframe
 
 log = logging.getLogger("forestslam.pipeline")
-
-TRAJECTORY_FILES = {
-    "odometry": "trajectory_odometry.tum",
-    "ba": "trajectory_ba.tum",
-    "slam": "trajectory_slam.tum",
-}
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if hasattr(o, "__dataclass_fields__"):
-        from dataclasses import asdict
-
-        return asdict(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    text = json.dumps(data, indent=2, default=_json_default, allow_nan=True)
-    write_text_atomic(path, text + "\n")
-
 
 def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | None = None) -> StereoCalibration | None:
     """Calibration from an explicit file, else the config, else `<stem>.calib.yaml` beside the sequence."""
@@ -68,17 +46,6 @@ def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | 
     if cfg.calibration is not None:
         return StereoCalibration.from_config(cfg.calibration)
     return None  # the sequence reader looks beside the bag
-
-
-def find_gt_map(cfg: Config, sequence_path: Path) -> Path | None:
-    if cfg.eval.gt_map:
-        p = Path(cfg.eval.gt_map)
-        if not p.is_file():
-            raise UserError(f"eval.gt_map: ground-truth map not found: {p}")
-        return p
-    p = sequence_path
-    cand = p.with_name(p.stem + ".gt_map.ply") if p.suffix else p / "gt_map.ply"
-    return cand if cand.is_file() else None
 
 
 class _RunLog:
@@ -239,69 +206,106 @@ def _make_frontend(cfg: Config):
     return create_frontend(fcfg)
 
 
-def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str, Any]:
-    from frontend.degrade import apply_degradation
+@dataclass
+class Stages:
+    """The stages of one run, connected by the pipeline (None: off in this run)."""
 
-    t_start = time.perf_counter()
-    calib = seq.calibration
-    camera = calib.rectified_camera
-    T_left_rect = calib.T_left_rectleft          # rectified left camera in the raw left camera
-    T_rect_left = inv_T(T_left_rect)
-    log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
-             camera.height, cfg.features.name, cfg.mode)
+    tracking: Any                           # frontend.Tracker | frontend.mono.MonoTracker
+    local_mapping: Any = None               # backend.Backend: local BA, sees the loops
+    ba_only: Any = None                     # backend.Backend for the BA-only comparison: never sees a loop
+    loop_closing: Any = None                # loop.LoopCloser
+    map_fusion: Any = None                  # mapping.MapFusion
+    map_skipped: str | None = None          # why this run has no map
 
+
+def build_stages(cfg: Config, fe, camera) -> Stages:
+    """The stages the config asks for (stereo: all of them; mono: tracking alone)."""
+    stereo_mode = cfg.mode == "stereo"
+    if stereo_mode:
+        from frontend.tracker import Tracker
+
+        st = Stages(Tracker(fe, camera, cfg.stereo, cfg.odometry))
+    else:
+        from frontend.mono import MonoTracker
+
+        st = Stages(MonoTracker(fe, camera.K, cfg.odometry))
+    if stereo_mode and cfg.backend.enabled:
+        from backend import Backend
+
+        st.local_mapping = Backend(cfg.backend, camera)
+        if cfg.loop.enabled:
+            from loop.closer import LoopCloser
+
+            st.ba_only = Backend(cfg.backend, camera)
+            st.loop_closing = LoopCloser(cfg.loop, fe, camera, cfg.odometry)
+    if stereo_mode and cfg.mapping.enabled:
+        from mapping.stage import MapFusion
+
+        st.map_fusion = MapFusion(cfg.mapping, cfg.stereo, camera)
+    if cfg.mapping.enabled and not stereo_mode:
+        st.map_skipped = ("monocular mode has no stereo depth, and building the map from a LiDAR topic "
+                          "is not implemented yet: no map.ply for this run")
+        log.warning(st.map_skipped)
+    return st
+
+
+def _log_stamp_gaps(seq, cfg: Config) -> None:
     gaps = list(getattr(seq, "stamp_gaps", []))
     if gaps:  # the tracker's motion model scales its prediction by each gap's length (Tracker._predict)
         log.warning("%d stamp gap(s) longer than %.1f frame periods, about %d frames missing: %s", len(gaps),
                     cfg.dataset.max_gap_periods, sum(g["frames_missing"] for g in gaps),
                     ", ".join(f"after frame {g['after_frame']} ({g['gap_s']:.3f} s)" for g in gaps[:10]))
 
-    stereo_mode = cfg.mode == "stereo"
-    if stereo_mode:
-        from frontend.tracker import Tracker
 
-        tracker = Tracker(fe, camera, cfg.stereo, cfg.odometry)
-    else:
-        from frontend.mono import MonoTracker
+def _on_keyframe(st: Stages, kf: Keyframe, state: RunState) -> None:
+    """Hand a new keyframe to MapFusion, LocalMapping (and the BA-only back end) and LoopClosing;
+    accepted loops go into LocalMapping's graph and trigger a global optimisation."""
+    state.kf_stamps[kf.id] = kf.stamp
+    state.kf_frame_index[kf.id] = kf.frame_index
+    state.kf_odometry[kf.id] = kf.T_w_c.copy()
+    if st.map_fusion is not None:
+        t0 = time.perf_counter()
+        st.map_fusion.insert(kf)
+        state.time("map_insert_ms", (time.perf_counter() - t0) * 1e3)
+    kf.image_left = kf.image_right = kf.disparity = None      # no stage keeps keyframe images
+    if st.local_mapping is not None:
+        t0 = time.perf_counter()
+        st.local_mapping.add_keyframe(kf)
+        state.time("local_ba_total_ms", (time.perf_counter() - t0) * 1e3)
+    if st.ba_only is not None:
+        st.ba_only.add_keyframe(kf)
+    if st.loop_closing is not None:
+        _close_loops(st, kf, state)
 
-        tracker = MonoTracker(fe, camera.K, cfg.odometry)
 
-    use_backend = stereo_mode and cfg.backend.enabled
-    use_loop = use_backend and cfg.loop.enabled
-    use_map = stereo_mode and cfg.mapping.enabled
-    map_skipped = None
-    if cfg.mapping.enabled and not stereo_mode:
-        map_skipped = ("monocular mode has no stereo depth, and building the map from a LiDAR topic "
-                       "is not implemented yet: no map.ply for this run")
-        log.warning(map_skipped)
-    backend = backend_ba = closer = builder = stereo_for_map = None
-    if use_backend:
-        from backend import Backend
+def _close_loops(st: Stages, kf: Keyframe, state: RunState) -> None:
+    lc, be = st.loop_closing, st.local_mapping
+    t0 = time.perf_counter()
+    constraints = lc.process(kf, be.keyframe_pose(kf.id))
+    state.time("loop_total_ms", (time.perf_counter() - t0) * 1e3)
+    for c in constraints:
+        be.add_loop(c.i, c.j, c.T_i_j, lc.noise_sigmas())
+        state.loops.append({"i": c.i, "j": c.j, "n_inliers": c.n_inliers, "inlier_ratio": c.inlier_ratio,
+                            "reproj_error_px": c.reproj_error_px, "T_i_j": c.T_i_j.tolist()})
+    if constraints:
+        t0 = time.perf_counter()
+        be.optimize_global(full_ba=False)   # the final BA runs once, at the end
+        lc.update_poses(be.keyframe_poses())
+        state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
 
-        backend = Backend(cfg.backend, camera)
-        if use_loop:
-            backend_ba = Backend(cfg.backend, camera)   # the BA-only comparison: never sees a loop
-            from loop.closer import LoopCloser
 
-            closer = LoopCloser(cfg.loop, fe, camera, cfg.odometry)
-    if use_map:
-        from mapping.cloud import keyframe_cloud
-        from mapping.fusion import MapBuilder
-        from frontend.stereo import StereoMatcher
+def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: bool) -> None:
+    """Every frame through Tracking; every keyframe through the other stages."""
+    from frontend.degrade import apply_degradation
 
-        builder = MapBuilder(cfg.mapping)
-        stereo_for_map = StereoMatcher(cfg.stereo, camera)
-
-    state = RunState()
-    n_total = len(seq)
-    bar = tqdm(total=n_total, desc="forest-slam", unit="frame", disable=not progress, dynamic_ncols=True)
+    calib = seq.calibration
+    bar = tqdm(total=len(seq), desc="forest-slam", unit="frame", disable=not progress, dynamic_ncols=True)
     for frame in seq:
         t0 = time.perf_counter()
-        frame = apply_degradation(frame, cfg.degradation)
-        frame = calib.rectify(frame)
+        frame = calib.rectify(apply_degradation(frame, cfg.degradation))
         state.time("rectify_ms", (time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
-        res: FrameResult | None = tracker.track(frame)
+        res: FrameResult | None = st.tracking.track(frame)
         if res is None:  # skipped by odometry.frame_interval (the original system's fixed interval)
             bar.update(1)
             continue
@@ -309,264 +313,120 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
         state.frames.append(_FrameRecord.from_result(res))
-        kf: Keyframe | None = res.keyframe
-        if kf is not None:
-            state.kf_stamps[kf.id] = kf.stamp
-            state.kf_frame_index[kf.id] = kf.frame_index
-            state.kf_odometry[kf.id] = kf.T_w_c.copy()
-            if builder is not None:
-                t0 = time.perf_counter()
-                disp = res.disparity
-                if disp is None:
-                    disp = stereo_for_map.compute_disparity(frame.left, frame.right)
-                builder.add(kf.id, keyframe_cloud(frame.left, disp, camera, cfg.mapping))
-                state.time("map_insert_ms", (time.perf_counter() - t0) * 1e3)
-            if backend is not None:
-                t0 = time.perf_counter()
-                backend.add_keyframe(kf)
-                state.time("local_ba_total_ms", (time.perf_counter() - t0) * 1e3)
-            if backend_ba is not None:
-                backend_ba.add_keyframe(kf)
-            if closer is not None:
-                t0 = time.perf_counter()
-                est = backend.keyframe_pose(kf.id)
-                constraints = closer.process(kf, est)
-                state.time("loop_total_ms", (time.perf_counter() - t0) * 1e3)
-                for c in constraints:
-                    backend.add_loop(c.i, c.j, c.T_i_j, closer.noise_sigmas())
-                    state.loops.append({"i": c.i, "j": c.j, "n_inliers": c.n_inliers,
-                                        "inlier_ratio": c.inlier_ratio, "reproj_error_px": c.reproj_error_px,
-                                        "T_i_j": c.T_i_j.tolist()})
-                if constraints:
-                    t0 = time.perf_counter()
-                    backend.optimize_global(full_ba=False)   # the final BA runs once, at the end
-                    closer.update_poses(backend.keyframe_poses())
-                    state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
-            # the keyframe packet is owned by the stages now; drop image-sized data
+        if res.keyframe is not None:
+            _on_keyframe(st, res.keyframe, state)
         res.disparity = None
         bar.update(1)
         bar.set_postfix(kf=len(state.kf_stamps), loops=len(state.loops), status=res.status, refresh=False)
     bar.close()
-    if not state.frames:
-        raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
-    check_tracking_health(dict(getattr(tracker, "stats", {})), len(state.frames),
-                          sum(1 for f in state.frames if not f.ok), cfg, bag)
 
-    # --- final optimisation and trajectories ------------------------------------------------
+
+def _final_trajectories(st: Stages, state: RunState, T_rect_left: np.ndarray
+                        ) -> tuple[dict[str, Trajectory], dict[str, dict[int, np.ndarray]]]:
+    """The final optimisations, then every frame's pose per trajectory (odometry, BA only, SLAM),
+    of the physical left camera, and the keyframe poses each trajectory rests on."""
     trajectories: dict[str, Trajectory] = {}
     stamps = np.array([f.stamp for f in state.frames])
-    odo = np.stack([f.T_w_c for f in state.frames])
-    trajectories["odometry"] = Trajectory(stamps, odo, "left_camera")
+    trajectories["odometry"] = Trajectory(stamps, np.stack([f.T_w_c for f in state.frames]), "left_camera")
     kf_poses_by_name: dict[str, dict[int, np.ndarray]] = {"odometry": dict(state.kf_odometry)}
-    for name, be in (("ba", backend_ba if use_loop else backend), ("slam", backend if use_loop else None)):
+    use_loop = st.loop_closing is not None
+    for name, be in (("ba", st.ba_only if use_loop else st.local_mapping),
+                     ("slam", st.local_mapping if use_loop else None)):
         if be is None:
             continue
         t0 = time.perf_counter()
         be.optimize_global()
         state.time(f"final_global_opt_{name}_ms", (time.perf_counter() - t0) * 1e3)
-        kf_poses = be.keyframe_poses()
-        kf_poses_by_name[name] = kf_poses
-        s, P = anchored_trajectory(state, kf_poses)
+        kf_poses_by_name[name] = be.keyframe_poses()
+        s, P = anchored_trajectory(state, kf_poses_by_name[name])
         trajectories[name] = Trajectory(s, P, "left_camera")
     # report the physical (raw) left camera: T_w_left = T_w_rect @ T_rect_left, world = first rectified frame
     cam_traj = {k: t.transformed(T_right=T_rect_left, frame="left_camera") for k, t in trajectories.items()}
-    for name, traj in cam_traj.items():
-        traj.comment = [f"forest-slam {name} trajectory of the left camera (OpenCV frame) in the world of the "
-                        f"first rectified left camera; sequence {bag.name}, features {cfg.features.name}, "
-                        f"mode {cfg.mode}"]
-        traj.write_tum(out / TRAJECTORY_FILES[name])
-    best = "slam" if "slam" in cam_traj else ("ba" if "ba" in cam_traj else "odometry")
-    if best != "odometry":
-        cam_traj[best].write_tum(out / "trajectory_optimised.tum")
+    return cam_traj, kf_poses_by_name
 
-    # --- metrics ------------------------------------------------------------------------------
+
+def _stage_metrics(cfg: Config, seq, st: Stages, state: RunState, bag: Path, best: str, out: Path) -> dict[str, Any]:
     metrics: dict[str, Any] = {
         "sequence": str(bag), "features": cfg.features.name, "mode": cfg.mode,
         "frames": len(state.frames), "keyframes": len(state.kf_stamps),
-        "tracking": dict(getattr(tracker, "stats", {})),
+        "tracking": dict(getattr(st.tracking, "stats", {})),
         "best_trajectory": best,
         "unpaired": dict(getattr(seq, "stats", {})),
         "stamp_gaps": list(getattr(seq, "stamp_gaps", [])),
     }
-    if backend is not None:
-        metrics["backend"] = backend.metrics()
-        if backend_ba is not None:
-            metrics["backend_ba_only"] = backend_ba.metrics()
-    if closer is not None:
-        lm = closer.metrics()
+    if st.local_mapping is not None:
+        metrics["backend"] = st.local_mapping.metrics()
+        if st.ba_only is not None:
+            metrics["backend_ba_only"] = st.ba_only.metrics()
+    if st.loop_closing is not None:
+        lm = st.loop_closing.metrics()
         lm["accepted_loops"] = state.loops
         metrics["loop"] = lm
-        write_json(out / "loop_diagnostics.json", closer.diagnostics())
-    gt = seq.ground_truth
-    if gt is not None:
-        from forestslam.evaluation import evaluate, segment_length
+        outputs.write_json(out / "loop_diagnostics.json", st.loop_closing.diagnostics())
+    return metrics
 
-        seg = segment_length(gt.path_length(), cfg.eval)
-        metrics["rpe_segment_m"] = seg
-        metrics["trajectories"] = {}
-        for name, traj in cam_traj.items():
-            m = evaluate(traj, gt, segment_m=seg, mono=cfg.mode == "mono", name=name)
-            metrics["trajectories"][name] = m
-        if closer is not None:
-            metrics["loop"]["ground_truth"] = _loop_ground_truth(state, gt.transformed(T_right=T_left_rect),
-                                                                  closer, cfg)
-    # --- map -----------------------------------------------------------------------------------
-    if builder is not None:
-        t0 = time.perf_counter()
-        metrics["map"] = _write_maps(cfg, builder, kf_poses_by_name, best, out, bag, cam_traj, gt, camera)
-        state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
-    if map_skipped:
-        metrics["map"] = {"skipped": map_skipped}
-    metrics["timings"] = {k: summary(v) for k, v in state.timings.items()}
+
+def _evaluate_trajectories(cfg: Config, gt: Trajectory, cam_traj: dict[str, Trajectory], st: Stages,
+                           state: RunState, T_left_rect: np.ndarray, metrics: dict[str, Any]) -> None:
+    from forestslam.evaluation import evaluate, segment_length
+
+    seg = segment_length(gt.path_length(), cfg.eval)
+    metrics["rpe_segment_m"] = seg
+    metrics["trajectories"] = {name: evaluate(traj, gt, segment_m=seg, mono=cfg.mode == "mono", name=name)
+                               for name, traj in cam_traj.items()}
+    if st.loop_closing is not None:
+        metrics["loop"]["ground_truth"] = _loop_ground_truth(state, gt.transformed(T_right=T_left_rect),
+                                                              st.loop_closing, cfg)
+
+
+def _timing_metrics(state: RunState, t_start: float) -> dict[str, Any]:
+    timings: dict[str, Any] = {k: summary(v) for k, v in state.timings.items()}
     ba_ms = state.timings.get("local_ba_total_ms", [])
     if ba_ms:
         n = min(100, max(1, len(ba_ms) // 2))   # the first and last 100 keyframes (halves of shorter runs)
-        metrics["timings"]["local_ba_first_last"] = {
+        timings["local_ba_first_last"] = {
             "n_each": n, "first_median_ms": float(np.median(ba_ms[:n])), "last_median_ms": float(np.median(ba_ms[-n:]))}
-    metrics["timings"]["total_s"] = time.perf_counter() - t_start
-    metrics["timings"]["fps"] = len(state.frames) / max(metrics["timings"]["total_s"], 1e-9)
+    timings["total_s"] = time.perf_counter() - t_start
+    timings["fps"] = len(state.frames) / max(timings["total_s"], 1e-9)
+    return timings
+
+
+def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    calib = seq.calibration
+    camera = calib.rectified_camera
+    T_left_rect = calib.T_left_rectleft          # rectified left camera in the raw left camera
+    log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
+             camera.height, cfg.features.name, cfg.mode)
+    _log_stamp_gaps(seq, cfg)
+    st = build_stages(cfg, fe, camera)
+    state = RunState()
+    _track_sequence(cfg, seq, st, state, progress)
+    if not state.frames:
+        raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
+    check_tracking_health(dict(getattr(st.tracking, "stats", {})), len(state.frames),
+                          sum(1 for f in state.frames if not f.ok), cfg, bag)
+
+    cam_traj, kf_poses_by_name = _final_trajectories(st, state, inv_T(T_left_rect))
+    best = outputs.write_trajectories(out, cam_traj, bag.name, cfg.features.name, cfg.mode)
+    metrics = _stage_metrics(cfg, seq, st, state, bag, best, out)
+    gt = seq.ground_truth
+    if gt is not None:
+        _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
+    if st.map_fusion is not None:
+        t0 = time.perf_counter()
+        metrics["map"] = outputs.write_maps(cfg, st.map_fusion, kf_poses_by_name, best, out, bag, cam_traj, gt,
+                                            camera)
+        state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
+    if st.map_skipped:
+        metrics["map"] = {"skipped": st.map_skipped}
+    metrics["timings"] = _timing_metrics(state, t_start)
     metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    if backend is not None and backend.stats:
-        _write_local_ba(out, backend.stats)
-    _write_plots(out, cam_traj, gt, state, metrics)
-    write_json(out / "metrics.json", metrics)
-    try:
-        from forestslam.report import write_report
-
-        write_report(out)
-    except Exception:  # the report is a view of what is written; a failure there must not lose the run
-        log.exception("writing report.html failed")
+    if st.local_mapping is not None and st.local_mapping.stats:
+        outputs.write_local_ba(out, st.local_mapping.stats)
+    outputs.write_plots(out, cam_traj, gt, [(lp["i"], lp["j"]) for lp in state.loops], state.kf_frame_index,
+                        metrics)
+    outputs.write_json(out / "metrics.json", metrics)
+    outputs.write_report(out)
     log.info("run finished in %.1f s", metrics["timings"]["total_s"])
-    return json.loads(json.dumps(metrics, default=_json_default))
-
-
-def alignment_transform(est: Trajectory, gt: Trajectory) -> np.ndarray:
-    """SE(3) Umeyama alignment T_gt_est of the estimate onto the ground truth at common stamps.
-
-    Positions alone leave the rotation about a straight path undetermined, so each pose also
-    contributes the tips of its unit x and y axes: the alignment uses orientation as well."""
-    from evo.core.geometry import umeyama_alignment
-
-    gt_i, covered = gt.interpolate(est.stamps)
-    if covered.sum() < 2:
-        return np.eye(4)
-    Pe, Pg = est.poses[covered], gt_i.poses
-
-    def pts(P: np.ndarray) -> np.ndarray:
-        return np.concatenate([P[:, :3, 3], P[:, :3, 3] + P[:, :3, 0], P[:, :3, 3] + P[:, :3, 1]])
-
-    r, t, _ = umeyama_alignment(pts(Pe).T, pts(Pg).T, False)
-    T = np.eye(4)
-    T[:3, :3] = r
-    T[:3, 3] = t
-    return T
-
-
-def _write_maps(cfg: Config, builder, kf_poses_by_name: dict[str, dict[int, np.ndarray]], best: str, out: Path,
-                bag: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, camera) -> dict[str, Any]:
-    """Fuse the keyframe clouds with the best and the odometry-only poses; write PLYs, slam.bag,
-    the top-down picture, and compare with the ground-truth scan when there is one.
-
-    Keyframe clouds are in their rectified left camera frame and keyframe poses map that frame into
-    the run's world (the first rectified left camera), the same world as the trajectories."""
-    from mapping.fusion import write_ply
-
-    result: dict[str, Any] = {}
-    maps = {}
-    names = [(best, "map.ply")] + ([("odometry", "map_odometry.ply")] if best != "odometry" else [])
-    for name, fname in names:
-        pcd = builder.fuse(kf_poses_by_name[name])
-        write_ply(out / fname, pcd)
-        maps[name] = pcd
-        result[f"{name}_points"] = len(pcd.points)
-    best_pcd = maps[best]
-    best_pts = np.asarray(best_pcd.points)
-    best_rgb = (np.asarray(best_pcd.colors) * 255).round().astype(np.uint8)
-    if cfg.mapping.write_bag:
-        from mapping.rosout import write_slam_bag
-
-        write_slam_bag(out / "slam.bag", {k: (t.stamps, t.poses) for k, t in cam_traj.items()}, best_pts, best_rgb)
-    T_gt_est = alignment_transform(cam_traj[best], gt) if gt is not None else None
-    try:
-        from mapping.plots import top_down
-
-        gt_est = None if gt is None else gt.transformed(T_left=inv_T(T_gt_est)).positions
-        top_down(out / "map_topdown.png", best_pts, best_rgb, {k: t.positions for k, t in cam_traj.items()},
-                 gt=gt_est)
-    except Exception:
-        log.exception("map picture failed")
-    gt_map = find_gt_map(cfg, bag)
-    if gt_map is not None and gt is not None:
-        result["eval"] = _evaluate_maps(cfg, maps, gt_map, cam_traj, kf_poses_by_name, camera, gt, out, best)
-    elif gt_map is None:
-        log.info("no ground-truth map for %s (set eval.gt_map): map not evaluated", bag)
-    return result
-
-
-MAX_VISIBILITY_POSES = 60
-
-
-def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, camera, gt: Trajectory,
-                   out: Path, best: str) -> dict[str, Any]:
-    """Compare maps with the ground-truth scan. Each map lives in its estimate's world; the
-    transform into the scan's world is the SE(3) alignment of that trajectory to the ground truth
-    (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>).
-    Completeness counts the scan points the keyframe cameras could see within the map's range."""
-    import open3d as o3d
-    from mapping.cloud import effective_max_depth
-    from mapping.evaluate import evaluate_map, error_image
-
-    from mapping.fusion import read_ply
-
-    gt_pts = np.asarray(read_ply(gt_map, what="ground-truth map").points)
-    res = {}
-    for name, pcd in maps.items():
-        traj = cam_traj[name]
-        T_gt_est = alignment_transform(traj, gt)
-        if cfg.eval.T_gt_world is not None:
-            T_gt_est = np.asarray(cfg.eval.T_gt_world) @ T_gt_est
-        kf = kf_poses_by_name[name]
-        ids = sorted(kf)
-        if len(ids) > MAX_VISIBILITY_POSES:  # about 1 s each; an even subset sees the same region
-            ids = [ids[k] for k in np.linspace(0, len(ids) - 1, MAX_VISIBILITY_POSES).round().astype(int)]
-        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est,
-                         observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
-                         max_range=effective_max_depth(camera, cfg.mapping))
-        res[name] = m.to_dict()
-        if name == best:
-            try:
-                error_image(out / "map_error.png", m)
-            except Exception:
-                log.exception("map error picture failed")
-    return res
-
-
-def _write_local_ba(out: Path, stats: list) -> None:
-    """local_ba.csv: what local BA did at each keyframe (backend.LocalBAStats), and its picture."""
-    from dataclasses import asdict
-
-    rows = [asdict(st) for st in stats]
-    cols = list(rows[0])
-    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
-                                for r in rows]
-    write_text_atomic(out / "local_ba.csv", "\n".join(lines) + "\n")
-    try:
-        from forestslam.plots import plot_local_ba
-
-        plot_local_ba(np.array([r["kf_id"] for r in rows]), np.array([r["time_ms"] for r in rows]),
-                      np.array([r["n_observations"] for r in rows]), out / "local_ba.png")
-    except Exception:
-        log.exception("local BA plot failed")
-
-
-def _write_plots(out: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, state: RunState,
-                 metrics: dict[str, Any]) -> None:
-    try:
-        from forestslam import plots
-    except ImportError:
-        return
-    try:
-        plots.plot_run(out, cam_traj, gt, loops=[(lp["i"], lp["j"]) for lp in state.loops],
-                       kf_frame_index=state.kf_frame_index, metrics=metrics)
-    except Exception:
-        log.exception("plots failed")
+    return outputs.plain(metrics)

@@ -109,6 +109,7 @@ class _Frame:
     ok: bool = True
     grey: np.ndarray | None = None          # rectified left, uint8
     grey_right: np.ndarray | None = None    # rectified right, uint8
+    frame: StereoFrame | None = None        # the rectified pair itself (handed on when it becomes a keyframe)
 
 
 def _sampson_px(T_c_ref: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -280,7 +281,7 @@ class Tracker(FrameSkipper):
             disparity = self.stereo.compute_disparity(gl, gr)
             stereo = self.stereo.points_from_disparity(fl, disparity, gl, gr)
         timings["depth"] = (time.perf_counter() - t0) * 1e3
-        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(gl), grey=gl, grey_right=gr), disparity
+        return _Frame(frame.index, frame.stamp, fl, stereo, thumbnail(gl), grey=gl, grey_right=gr, frame=frame), disparity
 
     # --- states -----------------------------------------------------------------------------
     def _initialise(self, cur: _Frame, disparity: np.ndarray | None) -> FrameResult:
@@ -629,7 +630,9 @@ class Tracker(FrameSkipper):
                        T_prev_c: np.ndarray | None, disparity: np.ndarray | None = None) -> Keyframe:
         kf = Keyframe(self._next_kf_id, cur.index, cur.stamp, cur.T_w_c.copy(), cur.features, cur.stereo,
                       prev_kf_id=None if prev is None else prev.id, matches_prev=matches_prev,
-                      T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail)
+                      T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail,
+                      image_left=None if cur.frame is None else cur.frame.left,
+                      image_right=None if cur.frame is None else cur.frame.right, disparity=disparity)
         self._next_kf_id += 1
         self.stats["keyframes"] += 1
         if self.cfg.refine_tracks and self.cfg.anchor_refine and cur.grey is not None:

@@ -118,6 +118,9 @@ class Keyframe:
     `prev_kf_id` / `matches_prev` associate keypoints of the previous keyframe (idx0) with
     this one's (idx1); `T_prev_c` is the front-end relative pose from the previous keyframe.
     `thumbnail` is a small grey image (for place recognition and pictures only).
+    `image_left` / `image_right` (rectified RGB) and `disparity` (the left disparity map, None
+    where the tracker computed none) travel with the packet only until MapFusion has made the
+    keyframe's cloud from them; it then drops them, so no stage keeps keyframe images.
     """
 
     id: int
@@ -129,8 +132,10 @@ class Keyframe:
     prev_kf_id: int | None = None
     matches_prev: Matches | None = None
     T_prev_c: np.ndarray | None = None
-    cloud: DenseCloud | None = None
     thumbnail: np.ndarray | None = None
+    image_left: np.ndarray | None = None
+    image_right: np.ndarray | None = None
+    disparity: np.ndarray | None = None
 
 
 @dataclass

@@ -57,7 +57,7 @@ def record(a: argparse.Namespace) -> None:
         if kf is not None:
             state.kf_odometry[kf.id] = kf.T_w_c.copy()
             keyframes.append(dataclasses.replace(kf, features=dataclasses.replace(kf.features, descriptors=None),
-                                                 thumbnail=None, cloud=None))
+                                                 thumbnail=None))
     meta_path = bag.with_suffix(".meta.json")
     data = {"bag": str(bag), "cfg": cfg, "keyframes": keyframes, "state": state, "gt": seq.ground_truth,
             "calibration": seq.calibration, "segment_m": segment_length(seq.ground_truth.path_length(), cfg.eval),

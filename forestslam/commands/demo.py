@@ -49,8 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=380)
     p.add_argument("--trajectory", default="loop", choices=["loop", "figure8", "straight"])
     p.add_argument("--seed", type=int, default=7)
-    # 240x150: the rendering of the bag and the run together take minutes on two cores
-    p.add_argument("--scale", type=float, default=0.25)
+    p.add_argument("--scale", type=float, default=0.5)
     p.add_argument("--features", help="feature front end (default from configs/synthetic.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_demo)
