@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from forestslam.calibration import StereoCalibration
-from forestslam.config import Config, dump_config, read_yaml, CalibrationConfig
+from forestslam.config import Config, dump_config
 from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory
 from frontend.geometry import inv_T
@@ -64,8 +64,9 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | None = None) -> StereoCalibration | None:
     """Calibration from an explicit file, else the config, else `<stem>.calib.yaml` beside the sequence."""
     if calibration_file is not None:
-        data = read_yaml(calibration_file)
-        return StereoCalibration.from_config(CalibrationConfig.model_validate(data.get("calibration", data)))
+        from forestslam.kalibr import read_calibration   # our layout or a Kalibr camchain
+
+        return StereoCalibration.from_config(read_calibration(calibration_file))
     if cfg.calibration is not None:
         return StereoCalibration.from_config(cfg.calibration)
     return None  # the sequence reader looks beside the bag

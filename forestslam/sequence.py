@@ -31,7 +31,7 @@ from forestslam.bagio import (
     pose_from_msg,
 )
 from forestslam.calibration import StereoCalibration
-from forestslam.config import DatasetConfig, load_config
+from forestslam.config import DatasetConfig
 from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory, TrajectoryError
 from frontend.geometry import inv_T
@@ -69,10 +69,10 @@ def find_calibration_file(path: Path) -> Path | None:
 
 
 def load_calibration_file(path: Path) -> StereoCalibration:
-    """A calibration YAML (top-level `calibration:` mapping, or the mapping itself)."""
-    cal = load_config(None, calibration=path).calibration
-    assert cal is not None
-    return StereoCalibration.from_config(cal)
+    """A calibration YAML (top-level `calibration:` mapping, or the mapping itself), or a Kalibr camchain."""
+    from forestslam.kalibr import read_calibration
+
+    return StereoCalibration.from_config(read_calibration(path))
 
 
 def _size_of(shape_wh: tuple[int, int]) -> np.ndarray:

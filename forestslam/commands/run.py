@@ -17,7 +17,7 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--blur", type=int, help="motion-blur kernel size applied to both images (ablation)")
     p.add_argument("--max-frames", type=int, help="read at most this many stereo pairs")
     p.add_argument("--device", help="auto | cpu | cuda")
-    p.add_argument("--calib", type=Path, help="calibration YAML (default: config, or <bag>.calib.yaml)")
+    p.add_argument("--calib", type=Path, help="calibration YAML, ours or a Kalibr camchain (default: config, or <bag>.calib.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set features.max_keypoints=2048 (repeatable)")
 
@@ -100,13 +100,37 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
         print(f"report: {(out / 'report.html').resolve()}")
 
 
+def calibration_from_args(cfg, args: argparse.Namespace):
+    """The config with `--calib FILE` (ours or a Kalibr camchain) as its `calibration:` section, so
+    the run folder's config.yaml records it, and `--body-from-cam FILE` as its T_body_cam."""
+    from forestslam.kalibr import read_calibration, read_T_body_cam
+    from forestslam.sequence import find_calibration_file
+
+    cal = cfg.calibration
+    if args.calib is not None:
+        cal = read_calibration(args.calib)
+    if getattr(args, "body_from_cam", None) is not None:
+        if cal is None:
+            beside = find_calibration_file(args.bag)
+            if beside is None:
+                raise UserError("--body-from-cam needs a calibration: give --calib FILE, a `calibration:` section "
+                                f"in the config, or put {args.bag.stem}.calib.yaml beside the bag")
+            cal = read_calibration(beside)
+        T_body_cam, body = read_T_body_cam(args.body_from_cam)
+        cal = cal.model_copy(update={"T_body_cam": T_body_cam.tolist(), "body_name": body})
+    if cal is not cfg.calibration:
+        cfg = cfg.model_copy(update={"calibration": cal})
+    return cfg
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from forestslam.pipeline import run_sequence
 
     if not args.bag.exists():
         raise UserError(f"sequence not found: {args.bag}")
     cfg = config_from_args(args)
-    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, calibration_file=args.calib)
+    cfg = calibration_from_args(cfg, args)
+    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet)
     print_summary(metrics, args.out)
     return 0
 
@@ -117,5 +141,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bag", "-b", type=Path, required=True, help="ROS1/ROS2 bag or image folder")
     p.add_argument("--out", "-o", type=Path, required=True, help="output folder")
     add_common_run_args(p)
+    p.add_argument("--body-from-cam", type=Path, metavar="FILE",
+                   help="T_body_cam (left camera in the body frame) replacing the calibration's: a YAML 4x4 "
+                        "matrix, a mapping with T_body_cam [and body_name], or a Kalibr camchain-imucam "
+                        "(inverse of cam0.T_cam_imu)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
