@@ -34,7 +34,7 @@ import json
 import logging
 import math
 from dataclasses import dataclass, fields
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -263,25 +263,44 @@ def _as_dict(row: TrajectoryMetrics | Mapping[str, Any]) -> dict[str, Any]:
     return row.to_dict() if isinstance(row, TrajectoryMetrics) else dict(row)
 
 
-def table_cells(rows: Iterable[TrajectoryMetrics | Mapping[str, Any]]) -> tuple[list[str], list[list[str]], list[str]]:
-    """(headers, cell strings per row, notes) of the metrics table; notes give each row's `reason`."""
+# the short table of `forest-slam compare`: leaderboard RPE, all-pairs RPE, ATE, path length
+COMPARE_COLUMNS = ("name", "rpe_median_pct", "rpe_all_pairs_median_pct", "ate_rmse_m", "path_length_m",
+                   "est_path_length_m", "n_matched")
+_EXTRA_COLUMNS = {"est_path_length_m": ("estimate path m", "{:.1f}")}
+
+
+def _columns(keys: Sequence[str] | None) -> list[tuple[str, str, str]]:
+    if keys is None:
+        return list(_COLUMNS)
+    known = {k: (h, k, f) for h, k, f in _COLUMNS} | {k: (h, k, f) for k, (h, f) in _EXTRA_COLUMNS.items()}
+    return [known[k] for k in keys]
+
+
+def table_cells(rows: Iterable[TrajectoryMetrics | Mapping[str, Any]], columns: Sequence[str] | None = None
+                ) -> tuple[list[str], list[list[str]], list[str]]:
+    """(headers, cell strings per row, notes) of the metrics table; notes give each row's `reason`.
+
+    `columns`: `TrajectoryMetrics` field names to show, in order (default: the full table)."""
+    cols = _columns(columns)
     body, notes = [], []
     for r in rows:
         d = _as_dict(r)
         cells = []
-        for _, key, fmt in _COLUMNS:
+        for _, key, fmt in cols:
             v = d.get(key)
             cells.append("—" if v is None else fmt.format(v))
         body.append(cells)
         if d.get("reason"):
             notes.append(f"{d.get('name') or 'trajectory'}: {d['reason']}")
-    return [h for h, _, _ in _COLUMNS], body, notes
+    return [h for h, _, _ in cols], body, notes
 
 
-def metrics_table_markdown(rows: Iterable[TrajectoryMetrics | Mapping[str, Any]]) -> str:
-    """A GitHub-markdown table with one row per trajectory (accepts metrics objects or their dicts)."""
+def metrics_table_markdown(rows: Iterable[TrajectoryMetrics | Mapping[str, Any]],
+                           columns: Sequence[str] | None = None) -> str:
+    """A GitHub-markdown table with one row per trajectory (accepts metrics objects or their dicts);
+    `columns` as in `table_cells`."""
     rows = list(rows)
-    headers, body, notes = table_cells(rows)
+    headers, body, notes = table_cells(rows, columns)
     seg = {_as_dict(r).get("segment_m") for r in rows} - {None}
     lines = ["| " + " | ".join(headers) + " |", "| " + " | ".join("---" for _ in headers) + " |"]
     lines += ["| " + " | ".join(c) + " |" for c in body]
@@ -300,4 +319,4 @@ def metrics_table_json(rows: Iterable[TrajectoryMetrics | Mapping[str, Any]]) ->
 
 
 __all__ = ["segment_length", "evaluate", "evaluate_many", "TrajectoryMetrics", "EvalDetail",
-           "metrics_table_markdown", "metrics_table_json", "table_cells"]
+           "metrics_table_markdown", "metrics_table_json", "table_cells", "COMPARE_COLUMNS"]

@@ -86,7 +86,7 @@ def _kv_table(d: Any) -> str:
     return f'<table class="kv">{rows}</table>'
 
 
-def _metrics_section(trajs: Any) -> str:
+def _metrics_section(trajs: Any, columns=None) -> str:
     if not isinstance(trajs, Mapping) or not trajs:
         return '<p class="muted">no trajectory metrics (no ground truth?)</p>'
     rows = []
@@ -95,7 +95,7 @@ def _metrics_section(trajs: Any) -> str:
         d.setdefault("name", name)
         d["name"] = d["name"] or name
         rows.append(d)
-    headers, body, notes = table_cells(rows)
+    headers, body, notes = table_cells(rows, columns)
     head = "".join(f"<th>{_e(h)}</th>" for h in headers)
     trs = "".join("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>" for cells in body)
     segs = sorted({d.get("segment_m") for d in rows if d.get("segment_m")})
@@ -206,6 +206,27 @@ def build_report_html(run_dir: str | Path) -> str:
     parts += [f'<div id="img-check" class="muted" data-ok="0" data-total="{min(len(pics), MAX_IMAGES)}">'
               "pictures not checked (scripts off)</div>",
               f"<script>{_CHECK_JS}</script>", "</body></html>"]
+    return "\n".join(parts) + "\n"
+
+
+def build_compare_html(title: str, trajectories: Mapping[str, Any], pictures: list[Path], base: Path, *,
+                       columns=None, notes: list[str] | None = None) -> str:
+    """A self-contained page comparing trajectories: the metrics table (`columns` of it) and the
+    given pictures (embedded), with free-text `notes` (what was compared, how stamps were found)."""
+    figs = "".join(_figure(p, base) for p in pictures) or '<p class="muted">no pictures</p>'
+    note_html = "".join(f"<li>{_e(n)}</li>" for n in notes or [])
+    parts = [
+        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>Forest SLAM comparison: {_e(title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>Comparison: {_e(title)}</h1>",
+        f'<p class="muted">written {_e(_dt.datetime.now().isoformat(timespec="seconds"))}</p>',
+        "<h2>Trajectory metrics</h2>", _metrics_section(trajectories, columns),
+    ]
+    if note_html:
+        parts.append(f'<ul class="kv">{note_html}</ul>')
+    parts += ["<h2>Pictures</h2>", f"<div>{figs}</div>",
+              f'<div id="img-check" class="muted" data-ok="0" data-total="{len(pictures)}">'
+              "pictures not checked (scripts off)</div>", f"<script>{_CHECK_JS}</script>", "</body></html>"]
     return "\n".join(parts) + "\n"
 
 

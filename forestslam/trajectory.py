@@ -1,7 +1,9 @@
 """Trajectories: stamps + poses `T_w_x`, TUM read/write, conversion to/from evo's PoseTrajectory3D.
 
 A TUM file is `t tx ty tz qx qy qz qw` per line; the header comment says which body the poses
-describe (e.g. `# frame: left_camera` or `# frame: body`).
+describe (e.g. `# frame: left_camera` or `# frame: body`). Other systems' files are read too:
+KITTI (12 numbers per line, the row-major 3x4 `T_w_x`, no stamps: they come from elsewhere) and
+EuRoC (csv `timestamp[ns], px, py, pz, qw, qx, qy, qz[, ...]`).
 """
 
 from __future__ import annotations
@@ -113,6 +115,60 @@ class Trajectory:
         if not stamps:
             raise TrajectoryError(f"{p}: no poses")
         return Trajectory(np.array(stamps), np.stack(poses), frame or header_frame or "unknown")
+
+    @staticmethod
+    def read_kitti(path: str | os.PathLike, stamps: np.ndarray, frame: str = "unknown") -> "Trajectory":
+        """KITTI poses (one row-major 3x4 matrix per line) at the given `stamps` (one per line)."""
+        p = Path(path)
+        if not p.is_file():
+            raise TrajectoryError(f"trajectory file not found: {p}")
+        poses = []
+        for n, line in enumerate(p.read_text().splitlines(), 1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = s.split()
+            if len(parts) != 12:
+                raise TrajectoryError(f"{p}:{n}: expected 12 numbers (KITTI: a row-major 3x4 pose), got {len(parts)}")
+            try:
+                T = np.eye(4)
+                T[:3, :] = np.array([float(x) for x in parts]).reshape(3, 4)
+            except ValueError:
+                raise TrajectoryError(f"{p}:{n}: not a number in {s!r}") from None
+            poses.append(T)
+        if not poses:
+            raise TrajectoryError(f"{p}: no poses")
+        stamps = np.asarray(stamps, dtype=float).reshape(-1)
+        if len(stamps) != len(poses):
+            raise TrajectoryError(f"{p}: {len(poses)} KITTI poses but {len(stamps)} stamps for them; KITTI files "
+                                  f"have no stamps, so they are taken from a file with one stamp per pose")
+        return Trajectory(stamps, np.stack(poses), frame)
+
+    @staticmethod
+    def read_euroc(path: str | os.PathLike, frame: str = "unknown") -> "Trajectory":
+        """EuRoC csv: `timestamp[ns], px, py, pz, qw, qx, qy, qz` (further columns ignored)."""
+        p = Path(path)
+        if not p.is_file():
+            raise TrajectoryError(f"trajectory file not found: {p}")
+        stamps, poses = [], []
+        for n, line in enumerate(p.read_text().splitlines(), 1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = [x.strip() for x in s.split(",")]
+            if len(parts) < 8:
+                raise TrajectoryError(f"{p}:{n}: expected at least 8 comma-separated values "
+                                      f"(EuRoC: timestamp[ns], px, py, pz, qw, qx, qy, qz), got {len(parts)}")
+            try:
+                ns = int(float(parts[0])) if "." in parts[0] or "e" in parts[0].lower() else int(parts[0])
+                v = np.array([float(x) for x in parts[1:8]])
+            except ValueError:
+                raise TrajectoryError(f"{p}:{n}: not a number in {s!r}") from None
+            stamps.append(ns * 1e-9)
+            poses.append(T_from_tum_row(np.concatenate([v[:3], v[4:7], v[3:4]])))   # w x y z -> x y z w
+        if not stamps:
+            raise TrajectoryError(f"{p}: no poses")
+        return Trajectory(np.array(stamps), np.stack(poses), frame)
 
     # --- evo ------------------------------------------------------------------------------
     def to_evo(self):

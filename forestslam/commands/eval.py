@@ -45,9 +45,23 @@ def _names(paths: list[str], given: list[str] | None) -> list[str]:
     return out
 
 
-def run(args: argparse.Namespace) -> int:
+def in_gt_frame(t, gt, calibration, source: str):
+    """`t` (a Trajectory) moved to the ground truth's body: a left_camera trajectory against a
+    ground truth of `calibration.body_name` goes through `calibration.T_body_cam`; other mismatches
+    of the files' `# frame:` headers are warned about."""
     import numpy as np
 
+    if calibration is not None and t.frame == "left_camera" and gt.frame == calibration.body_name:
+        T_body_cam = np.asarray(calibration.T_body_cam, float)
+        log.info("%s: left_camera poses moved to the %s frame with calibration.T_body_cam", source, gt.frame)
+        return t.transformed(T_right=np.linalg.inv(T_body_cam), frame=gt.frame)
+    if t.frame not in ("unknown", gt.frame) and gt.frame != "unknown":
+        log.warning("%s describes %r but the ground truth describes %r (give a config with "
+                    "calibration.T_body_cam to convert)", source, t.frame, gt.frame)
+    return t
+
+
+def run(args: argparse.Namespace) -> int:
     from forestslam.config import EvalConfig, load_config
     from forestslam.errors import UserError
     from forestslam.evaluation import evaluate_many, metrics_table_json, metrics_table_markdown
@@ -58,16 +72,7 @@ def run(args: argparse.Namespace) -> int:
     gt = Trajectory.read_tum(args.gt)
     ests = {}
     for name, path in zip(_names(args.est, args.names), args.est):
-        t = Trajectory.read_tum(path)
-        if cfg is not None and cfg.calibration is not None and t.frame == "left_camera" \
-                and gt.frame == cfg.calibration.body_name:
-            T_body_cam = np.asarray(cfg.calibration.T_body_cam, float)
-            t = t.transformed(T_right=np.linalg.inv(T_body_cam), frame=gt.frame)
-            log.info("%s: left_camera poses moved to the %s frame with calibration.T_body_cam", name, gt.frame)
-        elif t.frame not in ("unknown", gt.frame) and gt.frame != "unknown":
-            log.warning("%s describes %r but the ground truth describes %r (give --config with "
-                        "calibration.T_body_cam to convert)", path, t.frame, gt.frame)
-        ests[name] = t
+        ests[name] = in_gt_frame(Trajectory.read_tum(path), gt, cfg.calibration if cfg else None, str(path))
     if args.segment == "auto":
         seg = None
     else:
