@@ -433,9 +433,11 @@ def _write_maps(cfg: Config, builder, kf_poses_by_name: dict[str, dict[int, np.n
     best_pts = np.asarray(best_pcd.points)
     best_rgb = (np.asarray(best_pcd.colors) * 255).round().astype(np.uint8)
     if cfg.mapping.write_bag:
-        from mapping.rosout import write_slam_bag
+        from mapping.rosout import bag_name, write_slam_bag
 
-        write_slam_bag(out / "slam.bag", {k: (t.stamps, t.poses) for k, t in cam_traj.items()}, best_pts, best_rgb)
+        fmt = cfg.mapping.bag_format
+        write_slam_bag(out / bag_name(fmt), {k: (t.stamps, t.poses) for k, t in cam_traj.items()}, best_pts, best_rgb,
+                       path_snapshots=cfg.mapping.bag_path_snapshots, fmt=fmt)
     T_gt_est = alignment_transform(cam_traj[best], gt) if gt is not None else None
     try:
         from mapping.plots import top_down

@@ -550,3 +550,38 @@ def test_map_eval_cli_names_the_bad_file(tmp_path, capsys, case):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert ("T.yaml" if case == "bad_transform" else "map.ply") in err
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2-sqlite3", "mcap"])
+def test_slam_bag_in_each_format_reads_back_with_anyreader(tmp_path, fmt):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from mapping.rosout import bag_name, write_slam_bag
+
+    stamps = 100.0 + 0.1 * np.arange(12)
+    poses = np.stack([make_T(_rot(0, 3 * k, 0), [0.2 * k, 0.0, 0.1]) for k in range(12)])
+    pts = np.random.default_rng(1).uniform(-5, 5, (321, 3)).astype(np.float32)
+    out = tmp_path / bag_name(fmt)
+    counts = write_slam_bag(out, {"slam": (stamps, poses), "odometry": (stamps, poses)}, pts, None,
+                            path_snapshots=3, fmt=fmt)
+    assert counts == {"/forest_slam/path_slam": 3, "/forest_slam/path_odometry": 3, "/forest_slam/map": 1}
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]            # no temporary left behind
+    if fmt != "ros1":
+        assert out.is_dir() and (out / "metadata.yaml").is_file()
+        assert (out / f"slam_bag.{'mcap' if fmt == 'mcap' else 'db3'}").is_file()
+    with AnyReader([out], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:
+        assert {c.topic: c.msgtype for c in r.connections} == {
+            "/forest_slam/path_slam": "nav_msgs/msg/Path", "/forest_slam/path_odometry": "nav_msgs/msg/Path",
+            "/forest_slam/map": "sensor_msgs/msg/PointCloud2"}
+        msgs: dict[str, list] = {}
+        for c, t, raw in r.messages():
+            msgs.setdefault(c.topic, []).append(r.deserialize(raw, c.msgtype))
+    assert [len(m.poses) for m in msgs["/forest_slam/path_slam"]] == [4, 8, 12]
+    got = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                    for p in msgs["/forest_slam/path_slam"][-1].poses])
+    np.testing.assert_allclose(got, poses[:, :3, 3], atol=1e-9)
+    (cloud,) = msgs["/forest_slam/map"]
+    assert cloud.width == 321 and [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"]
+    xyz = np.frombuffer(bytes(cloud.data), dtype=np.float32).reshape(-1, 4)[:, :3]
+    np.testing.assert_allclose(xyz, pts)
