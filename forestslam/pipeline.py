@@ -166,8 +166,10 @@ def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, closer, cfg: 
 
 
 def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
-                 calibration_file: str | os.PathLike | None = None) -> dict[str, Any]:
-    """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`."""
+                 calibration_file: str | os.PathLike | None = None,
+                 rerun: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`.
+    `rerun`: also write a Rerun recording (.rrd) there (forestslam.rerun_out)."""
     from forestslam.sequence import open_sequence
 
     bag = Path(bag)
@@ -183,7 +185,7 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     write_text_atomic(out / "config.yaml", dump_config(cfg))
     with _RunLog(out / "run.log"):
         try:
-            return _run(cfg, seq, fe, bag, out, progress)
+            return _run(cfg, seq, fe, bag, out, progress, rerun)
         except Exception:
             log.exception("run failed")
             raise
@@ -198,7 +200,7 @@ def _make_frontend(cfg: Config):
     return create_frontend(fcfg)
 
 
-def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str, Any]:
+def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None) -> dict[str, Any]:
     from frontend.degrade import apply_degradation
 
     t_start = time.perf_counter()
@@ -218,6 +220,11 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         from frontend.mono import MonoTracker
 
         tracker = MonoTracker(fe, camera.K, cfg.odometry)
+    recorder = None
+    if rerun is not None:
+        from forestslam.rerun_out import RerunRecorder
+
+        recorder = RerunRecorder(rerun, camera, tracker=tracker)
 
     use_backend = stereo_mode and cfg.backend.enabled
     use_loop = use_backend and cfg.loop.enabled
@@ -262,6 +269,9 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
         state.frames.append(_FrameRecord.from_result(res))
+        if recorder is not None:
+            recorder.log_frame(res, frame, {"rectify": state.timings["rectify_ms"][-1],
+                                            "track": state.timings["track_ms"][-1]})
         kf: Keyframe | None = res.keyframe
         if kf is not None:
             state.kf_stamps[kf.id] = kf.stamp
@@ -295,6 +305,9 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
                     backend.optimize_global(full_ba=False)   # the final BA runs once, at the end
                     closer.update_poses(backend.keyframe_poses())
                     state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
+            if recorder is not None:
+                recorder.log_keyframe(kf, len(state.loops), {k[:-3]: state.timings[k][-1] for k in (
+                    "map_insert_ms", "local_ba_total_ms", "loop_total_ms") if k in state.timings})
             # the keyframe packet is owned by the stages now; drop image-sized data
         res.disparity = None
         bar.update(1)
@@ -379,6 +392,10 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
     if backend is not None and backend.stats:
         _write_local_ba(out, backend.stats)
     _write_plots(out, cam_traj, gt, state, metrics)
+    if recorder is not None:
+        gt_w = None if gt is None else gt.transformed(T_left=inv_T(alignment_transform(cam_traj[best], gt)))
+        recorder.log_final(cam_traj, ground_truth=gt_w, keyframe_poses=kf_poses_by_name, best=best,
+                           loops=[(lp["i"], lp["j"]) for lp in state.loops], map_ply=out / "map.ply")
     write_json(out / "metrics.json", metrics)
     try:
         from forestslam.report import write_report

@@ -130,7 +130,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UserError(f"sequence not found: {args.bag}")
     cfg = config_from_args(args)
     cfg = calibration_from_args(cfg, args)
-    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet)
+    if args.rerun is not None and args.rerun.suffix != ".rrd":
+        raise UserError(f"--rerun {args.rerun}: a Rerun recording file ends in .rrd")
+    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, rerun=args.rerun)
     print_summary(metrics, args.out)
     return 0
 
@@ -145,5 +147,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="T_body_cam (left camera in the body frame) replacing the calibration's: a YAML 4x4 "
                         "matrix, a mapping with T_body_cam [and body_name], or a Kalibr camchain-imucam "
                         "(inverse of cam0.T_cam_imu)")
+    p.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+                   help="also write a Rerun recording: images with keypoints, trajectories, keyframes, loops, "
+                        "map, per-frame scalars (open with `rerun FILE.rrd`)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
