@@ -12,7 +12,7 @@ import logging
 import sys
 
 # module name in forestslam.commands, in the order `--help` lists them
-COMMANDS = ["synth", "run", "eval", "compare", "map_eval", "match_eval", "ablate", "leaderboard", "calib", "weights", "demo", "info"]
+COMMANDS = ["synth", "run", "eval", "compare", "peer", "map_eval", "match_eval", "ablate", "leaderboard", "calib", "weights", "demo", "info"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,59 @@
+"""`forest-slam peer orbslam3`: run another SLAM system on a sequence with our reader and rectification,
+writing its trajectory as TUM for `forest-slam compare` (see forestslam/peers)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("peer", help="run another SLAM system (ORB-SLAM3) on a sequence, for `compare`",
+                       description="Run a peer system on the rectified pairs of a sequence and write its "
+                                   "trajectory (TUM, left camera) into --out.")
+    s = p.add_subparsers(dest="peer", metavar="SYSTEM")
+    o = s.add_parser("orbslam3", help="ORB-SLAM3 stereo through pyorbslam3 (GPL-3.0; installed separately)")
+    o.add_argument("--bag", "-b", type=Path, required=True, help="ROS1/ROS2 bag or image folder")
+    o.add_argument("--out", "-o", type=Path, required=True, help="output folder")
+    o.add_argument("--config", "-c", type=Path, help="config YAML (dataset topics, calibration)")
+    o.add_argument("--calib", type=Path, help="calibration YAML, ours or a Kalibr camchain")
+    o.add_argument("--max-frames", type=int, help="read at most this many stereo pairs")
+    o.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    o.add_argument("--vocabulary", type=Path, help="ORB-SLAM3's ORBvoc.txt (default: $PYORBSLAM3_VOCAB or "
+                                                 "pyorbslam3's cache; else a small one is trained from the sequence)")
+    o.add_argument("--orb-features", type=int, default=1200, help="ORB features per image (ORBextractor.nFeatures)")
+    o.set_defaults(func=run_orbslam3)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def run_orbslam3(args: argparse.Namespace) -> int:
+    from forestslam.config import load_config
+    from forestslam.errors import UserError
+    from forestslam.peers.orbslam3 import run_orbslam3 as run
+
+    if not args.bag.exists():
+        raise UserError(f"sequence not found: {args.bag}")
+    overrides = list(args.set or [])
+    if args.max_frames is not None:
+        overrides.append(f"dataset.max_frames={args.max_frames}")
+    cfg = load_config(args.config, overrides)
+    cal = cfg.calibration
+    if args.calib is not None:
+        from forestslam.kalibr import read_calibration
+
+        cal = read_calibration(args.calib)
+    res = run(args.bag, args.out, dataset=cfg.dataset.model_dump(), calibration=None if cal is None else cal.model_dump(),
+              vocabulary=args.vocabulary, n_features=args.orb_features)
+    print(f"ORB-SLAM3: {res.frames} frames, tracking states {res.states}")
+    print(f"vocabulary: {res.vocabulary}")
+    print(f"trajectory: {res.trajectory}")
+    if res.ground_truth is not None:
+        from forestslam.evaluation import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
+        from forestslam.trajectory import Trajectory
+
+        gt = Trajectory.read_tum(res.ground_truth)
+        rows = evaluate_many({"orbslam3": Trajectory.read_tum(res.trajectory)}, gt)
+        print(metrics_table_markdown(rows, COMPARE_COLUMNS), end="")
+        print(f"compare with a run: forest-slam compare --gt {res.ground_truth} --est orbslam3={res.trajectory} "
+              f"--run RUN_DIR --out DIR")
+    return 0

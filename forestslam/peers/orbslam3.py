@@ -1,0 +1,264 @@
+"""ORB-SLAM3 (stereo, through the `pyorbslam3` bindings) on one of our sequences: the rectified pairs our
+reader gives, an ORB-SLAM3 settings file written from our rectified camera, and the trajectory back as a
+TUM file of the left camera in our run's world, for `forest-slam compare`.
+
+ORB-SLAM3 needs a DBoW2 ORB vocabulary. The official `ORBvoc.txt` (139 MB, ORB-SLAM3's repository) is
+used when given (or found by pyorbslam3 through `$PYORBSLAM3_VOCAB` or its cache); without it a small
+vocabulary is trained here from the sequence's own ORB descriptors (`train_vocabulary`). That one is
+enough for tracking and local mapping, but place recognition (relocalisation, loops) is weaker than with
+the official one, so such numbers are not ORB-SLAM3's published behaviour; the output says which was used.
+ORB-SLAM3 runs in a child process: a crash inside it becomes an error message, not a lost session.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from forestslam.errors import UserError
+
+log = logging.getLogger(__name__)
+
+TRAJECTORY_FILE = "trajectory_orbslam3.tum"
+GT_FILE = "ground_truth_left_camera.tum"
+LOG_FILE = "orbslam3.log"
+
+
+def available() -> str | None:
+    """None when pyorbslam3 imports, else why not (with how to install it)."""
+    try:
+        import pyorbslam3  # noqa: F401
+    except ImportError as e:
+        return (f"the ORB-SLAM3 peer needs the pyorbslam3 package (GPL-3.0, not installed by `make`): "
+                f"`.venv/bin/uv pip install --python .venv/bin/python pyorbslam3` ({e})")
+    return None
+
+
+def find_vocabulary(given: str | os.PathLike | None) -> Path | None:
+    """The ORB vocabulary: `given`, else `$PYORBSLAM3_VOCAB`, else pyorbslam3's cache; never downloads."""
+    if given is not None:
+        p = Path(given)
+        if not p.is_file():
+            raise UserError(f"--vocabulary: file not found: {p}")
+        return p
+    try:
+        import pyorbslam3
+
+        return Path(pyorbslam3.vocabulary_path(download=False))
+    except (ImportError, FileNotFoundError):
+        return None
+
+
+# --- a small DBoW2 vocabulary ---------------------------------------------------------------------
+def _k_majority(bits: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """k-majority clustering of binary descriptors (N,256) bits: (centres (k,256), labels (N,))."""
+    centres = bits[rng.choice(len(bits), k, replace=False)]
+    labels = np.zeros(len(bits), np.int64)
+    for _ in range(iters):
+        d = np.stack([np.count_nonzero(bits != c, axis=1) for c in centres], axis=1)   # (N,k) Hamming
+        labels = d.argmin(1)
+        centres = np.stack([(bits[labels == j].mean(0) >= 0.5).astype(np.uint8) if np.any(labels == j) else centres[j]
+                            for j in range(k)])
+    return centres, labels
+
+
+def train_vocabulary(descriptors_per_image: list[np.ndarray], path: str | os.PathLike, *, k: int = 10,
+                     levels: int = 3, seed: int = 0) -> int:
+    """Write a DBoW2 text vocabulary (ORB-SLAM3's `ORBvoc.txt` layout: header `k L scoring weighting`,
+    then one node per line `parent is_leaf d0 .. d31 weight`) trained by hierarchical k-majority on the
+    ORB descriptors of some images, with IDF leaf weights. Returns the number of words."""
+    rng = np.random.default_rng(seed)
+    descs = [np.asarray(d, np.uint8).reshape(-1, 32) for d in descriptors_per_image if d is not None and len(d)]
+    if not descs:
+        raise UserError("no ORB features in the images: cannot train a vocabulary")
+    bits = np.unpackbits(np.concatenate(descs), axis=1)
+    image_of = np.concatenate([np.full(len(d), i) for i, d in enumerate(descs)])
+    nodes: list[list[Any]] = []            # [parent, is_leaf, packed descriptor, members]
+
+    def split(members: np.ndarray, parent: int, level: int) -> None:
+        c, lab = _k_majority(bits[members], k, rng)
+        first = len(nodes) + 1
+        for j in range(k):
+            sub = members[lab == j]
+            leaf = level == levels - 1 or len(sub) < k
+            nodes.append([parent, leaf, np.packbits(c[j]), sub])
+        for j in range(k):
+            nid = first + j
+            if not nodes[nid - 1][1]:
+                split(nodes[nid - 1][3], nid, level + 1)
+
+    if len(bits) < k:
+        raise UserError(f"only {len(bits)} ORB features in the images: too few to train a vocabulary")
+    split(np.arange(len(bits)), 0, 0)
+    n_images = len(descs)
+    lines = [f"{k} {levels} 0 0"]          # TF_IDF weighting, L1 scoring (as ORBvoc.txt)
+    n_words = 0
+    for parent, leaf, d, members in nodes:
+        w = 0.0
+        if leaf:
+            n_words += 1
+            seen = len(np.unique(image_of[members])) if len(members) else 0
+            w = float(np.log(n_images / seen)) if seen else 0.0
+        lines.append(f"{parent} {int(leaf)} " + " ".join(str(int(x)) for x in d) + f" {w:.6f}")
+    from frontend.io import write_text_atomic
+
+    write_text_atomic(path, "\n".join(lines))     # no final newline: DBoW2 would read an empty node
+    return n_words
+
+
+def settings_yaml(camera, *, n_features: int = 1200, fps: float = 10.0, th_depth: float = 40.0) -> str:
+    """ORB-SLAM3 settings (its legacy stereo layout, as its KITTI examples) for rectified images of `camera`."""
+    return f"""%YAML:1.0
+# written by forest-slam peer orbslam3: the rectified camera of the sequence (no distortion)
+Camera.type: "PinHole"
+Camera.fx: {camera.fx!r}
+Camera.fy: {camera.fy!r}
+Camera.cx: {camera.cx!r}
+Camera.cy: {camera.cy!r}
+Camera.k1: 0.0
+Camera.k2: 0.0
+Camera.p1: 0.0
+Camera.p2: 0.0
+Camera.width: {camera.width}
+Camera.height: {camera.height}
+Camera.fps: {fps!r}
+Camera.bf: {camera.fx * camera.baseline!r}
+Camera.RGB: 1
+ThDepth: {th_depth!r}
+ORBextractor.nFeatures: {n_features}
+ORBextractor.scaleFactor: 1.2
+ORBextractor.nLevels: 8
+ORBextractor.iniThFAST: 20
+ORBextractor.minThFAST: 7
+Viewer.KeyFrameSize: 0.05
+Viewer.KeyFrameLineWidth: 1.0
+Viewer.GraphLineWidth: 0.9
+Viewer.PointSize: 2.0
+Viewer.CameraSize: 0.08
+Viewer.CameraLineWidth: 3.0
+Viewer.ViewpointX: 0.0
+Viewer.ViewpointY: -0.7
+Viewer.ViewpointZ: -1.8
+Viewer.ViewpointF: 500.0
+"""
+
+
+# --- the run -------------------------------------------------------------------------------------
+@dataclass
+class PeerResult:
+    trajectory: Path
+    ground_truth: Path | None
+    vocabulary: str                # "official" or "trained here (N words)"
+    frames: int
+    states: dict[str, int]
+
+
+def _open(bag: Path, dataset: dict, calibration: dict | None):
+    from forestslam.calibration import StereoCalibration
+    from forestslam.config import CalibrationConfig, DatasetConfig
+    from forestslam.sequence import open_sequence
+
+    calib = None if calibration is None else StereoCalibration.from_config(CalibrationConfig.model_validate(calibration))
+    seq = open_sequence(bag, DatasetConfig.model_validate(dataset), calibration=calib)
+    if seq.calibration is None:
+        raise UserError(f"{bag}: no calibration: give --calib FILE or put {bag.stem}.calib.yaml beside the bag")
+    return seq
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settings: str, tum: str, log_path: str,
+           queue) -> None:
+    """In the child process: run ORB-SLAM3 on every rectified pair, save its TUM trajectory."""
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)                            # ORB-SLAM3 talks on stdout: into the log
+    import pyorbslam3 as pos
+
+    seq = _open(Path(bag), dataset, calibration)
+    states: dict[str, int] = {}
+    n = 0
+    slam = pos.Slam(vocab_file=vocab, settings_file=settings, sensor=pos.Sensor.STEREO, use_viewer=False)
+    try:
+        for frame in seq:
+            f = seq.calibration.rectify(frame)
+            res = slam.track_stereo(_grey(f.left), _grey(f.right), float(f.stamp))
+            s = str(res.state).split(".")[-1]
+            states[s] = states.get(s, 0) + 1
+            n += 1
+    finally:
+        if not slam.is_shutdown():
+            slam.shutdown()
+    slam.save_trajectory_tum(tum)
+    queue.put({"frames": n, "states": states})
+
+
+def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dict | None = None,
+                 calibration: dict | None = None, vocabulary: str | os.PathLike | None = None,
+                 n_features: int = 1200, vocab_images: int = 40) -> PeerResult:
+    """ORB-SLAM3 stereo on `bag`; writes `out/trajectory_orbslam3.tum` (left camera, our world: the first
+    rectified left camera), the settings, the log, the ground truth of the left camera when the sequence
+    has one, and the trained vocabulary when no official one is found."""
+    why = available()
+    if why:
+        raise UserError(why)
+    from forestslam.config import DatasetConfig
+    from forestslam.trajectory import Trajectory
+    from frontend.geometry import inv_T
+
+    bag, out = Path(bag), Path(out)
+    dataset = dataset or DatasetConfig().model_dump()
+    seq = _open(bag, dataset, calibration)
+    out.mkdir(parents=True, exist_ok=True)
+    cam = seq.calibration.rectified_camera
+    vocab = find_vocabulary(vocabulary)
+    if vocab is not None:
+        vocab_note = f"official ({vocab})"
+    else:
+        import cv2
+
+        orb = cv2.ORB_create(n_features)
+        step = max(1, len(seq) // max(1, vocab_images))
+        descs = []
+        for frame in seq:
+            if frame.index % step == 0:
+                descs.append(orb.detectAndCompute(_grey(seq.calibration.rectify(frame).left), None)[1])
+        vocab = out / "orb_vocabulary.txt"
+        n_words = train_vocabulary(descs, vocab)
+        vocab_note = f"trained here from {len(descs)} images of the sequence ({n_words} words; not ORBvoc.txt)"
+        log.warning("no ORBvoc.txt given or cached: using a small vocabulary %s", vocab_note)
+    settings = out / "orbslam3_settings.yaml"
+    from frontend.io import write_text_atomic
+
+    write_text_atomic(settings, settings_yaml(cam, n_features=n_features))
+    raw = out / ".orbslam3_raw.tum"
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child, args=(str(bag), dataset, calibration, str(vocab), str(settings), str(raw),
+                                         str(out / LOG_FILE), q))
+    p.start()
+    p.join()
+    if p.exitcode != 0 or not raw.is_file():
+        raise UserError(f"ORB-SLAM3 failed on {bag} (exit code {p.exitcode}); see {out / LOG_FILE}")
+    info = q.get(timeout=10)
+    est = Trajectory.read_tum(raw, frame="left_camera")
+    raw.unlink()
+    T_rect_left = inv_T(seq.calibration.T_left_rectleft)
+    traj = est.transformed(T_right=T_rect_left, frame="left_camera")
+    traj.comment = [f"ORB-SLAM3 (pyorbslam3, stereo) trajectory of the left camera (OpenCV frame) in the world of "
+                    f"its first rectified left camera; sequence {bag.name}; vocabulary {vocab_note}"]
+    traj.write_tum(out / TRAJECTORY_FILE)
+    gt_path = None
+    if seq.ground_truth is not None:
+        gt_path = out / GT_FILE
+        seq.ground_truth.write_tum(gt_path)
+    return PeerResult(out / TRAJECTORY_FILE, gt_path, vocab_note, int(info["frames"]), dict(info["states"]))

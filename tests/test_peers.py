@@ -1,0 +1,54 @@
+"""The ORB-SLAM3 peer: the vocabulary we train is a valid DBoW2 text file; without pyorbslam3 the
+command says how to install it; with it (installed separately, GPL-3.0) a stereo run gives a TUM
+trajectory close to the ground truth."""
+
+import numpy as np
+import pytest
+
+from forestslam.cli import main
+from forestslam.peers import orbslam3 as peer
+
+
+def test_trained_vocabulary_is_a_dbow2_text_file(tmp_path):
+    rng = np.random.default_rng(0)
+    descs = [rng.integers(0, 256, (300, 32), dtype=np.uint8) for _ in range(6)]
+    n_words = peer.train_vocabulary(descs, tmp_path / "voc.txt", k=5, levels=2)
+    lines = (tmp_path / "voc.txt").read_text().split("\n")
+    assert lines[0] == "5 2 0 0" and lines[-1] != ""                  # header; no empty last node
+    nodes = [ln.split() for ln in lines[1:]]
+    assert all(len(n) == 2 + 32 + 1 for n in nodes)                   # parent, leaf, 32 bytes, weight
+    parents = [int(n[0]) for n in nodes]
+    assert all(p < i + 1 for i, p in enumerate(parents))              # a parent is written before its children
+    assert sum(int(n[1]) for n in nodes) == n_words == 25             # 5 x 5 leaves
+    assert all(0 <= int(x) <= 255 for n in nodes for x in n[2:34])
+    inner = {p for p in parents}
+    assert all((int(n[1]) == 1) == (i + 1 not in inner) for i, n in enumerate(nodes))   # leaves have no children
+
+
+def test_without_pyorbslam3_the_command_says_how_to_install(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(peer, "available", lambda: "the ORB-SLAM3 peer needs the pyorbslam3 package")
+    bag = tmp_path / "x.bag"
+    bag.write_bytes(b"")
+    assert main(["peer", "orbslam3", "--bag", str(bag), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pyorbslam3" in err[0]
+
+
+def test_orbslam3_stereo_run_gives_a_trajectory(tmp_path, capsys):
+    pytest.importorskip("pyorbslam3")
+    from forestslam.synth import synthesize
+    from forestslam.trajectory import Trajectory
+
+    res = synthesize(tmp_path / "seq", "p", frames=16, trajectory="loop", seed=7, scale=0.5, progress=False,
+                     still_s=0.2, map_spacing=0.1, map_radius=8.0)
+    out = tmp_path / "peer"
+    assert main(["peer", "orbslam3", "--bag", str(res["bag"]), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "ORB-SLAM3: 16 frames" in text and "trained here" in text
+    est = Trajectory.read_tum(out / peer.TRAJECTORY_FILE)
+    gt = Trajectory.read_tum(out / peer.GT_FILE)
+    assert len(est) >= 12 and est.frame == "left_camera"
+    from forestslam.evaluation import evaluate
+
+    m = evaluate(est, gt, segment_m=1.0)
+    assert m.ate_rmse_m is not None and m.ate_rmse_m < 0.05
