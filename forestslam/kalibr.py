@@ -177,8 +177,10 @@ def describe(cal: CalibrationConfig) -> dict[str, Any]:
 
     sc = StereoCalibration.from_config(cal)
     cam = sc.rectified_camera
-    sc._compute()
-    R1, R2 = sc._rect[0], sc._rect[1]
+    # R1 turns raw left into rectified left coordinates; both rectified cameras share one orientation,
+    # so the right one's is R2 = R1 @ R_left_right
+    R1 = sc.T_left_rectleft[:3, :3].T
+    R2 = R1 @ sc.T_left_right[:3, :3]
 
     def rot(R: np.ndarray) -> dict[str, float]:
         import cv2

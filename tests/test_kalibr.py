@@ -13,6 +13,7 @@ from forestslam.config import load_config
 from forestslam.errors import UserError
 from forestslam.kalibr import read_calibration, read_T_body_cam
 from frontend.geometry import inv_T, make_T
+from frontend.types import StereoFrame
 
 REPO = Path(__file__).resolve().parents[1]
 T_IMU_CAM0 = make_T(np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]), np.array([0.18, 0.15, -0.01]))
@@ -52,11 +53,15 @@ def test_kalibr_and_our_layout_give_identical_rectification(tmp_path, ours):
     ca, cb = a.rectified_camera, b.rectified_camera   # T_cn_cnm1 inverted twice: equal to ~1e-15
     for k in ("fx", "fy", "cx", "cy", "baseline", "width", "height"):
         assert getattr(ca, k) == pytest.approx(getattr(cb, k), rel=1e-12), k
-    a._compute(), b._compute()
-    for ma, mb in zip(a._maps, b._maps):
-        for x, y in zip(ma, mb):
-            np.testing.assert_allclose(x, y, atol=1e-4)
     np.testing.assert_allclose(a.T_left_rectleft, b.T_left_rectleft, atol=1e-12)
+    # the rectification maps: the same raw pixels land on the same rectified pixels, images alike
+    uv = np.random.default_rng(1).uniform([0, 0], [959, 599], (200, 2))
+    np.testing.assert_allclose(a.rectify_points_left(uv), b.rectify_points_left(uv), atol=1e-9)
+    np.testing.assert_allclose(a.rectify_points_right(uv), b.rectify_points_right(uv), atol=1e-9)
+    img = np.random.default_rng(2).integers(0, 256, (600, 960, 3), dtype=np.uint8)
+    fa, fb = a.rectify(StereoFrame(0, 0.0, img, img)), b.rectify(StereoFrame(0, 0.0, img, img))
+    np.testing.assert_array_equal(fa.left, fb.left)
+    np.testing.assert_array_equal(fa.right, fb.right)
 
 
 def test_T_cn_cnm1_is_the_inverse_of_T_left_right(tmp_path, ours):
@@ -106,6 +111,22 @@ def test_missing_key_is_named(tmp_path, ours):
     del d["cam0"]["resolution"]
     with pytest.raises(UserError, match=r"missing key cam0.resolution"):
         read_calibration(write(tmp_path / "c.yaml", d))
+
+
+def test_describe_gives_opencv_rectification_rotations(ours):
+    import cv2
+
+    from forestslam.kalibr import describe
+
+    sc = StereoCalibration.from_config(ours)
+    T_rl = inv_T(sc.T_left_right)
+    R1, R2, *_ = cv2.stereoRectify(sc.left.K, sc.left.dist, sc.right.K, sc.right.dist, sc.image_size,
+                                   T_rl[:3, :3].copy(), T_rl[:3, 3].reshape(3, 1).copy(),
+                                   flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    d = describe(ours)
+    for R, key in ((R1, "rectification_left"), (R2, "rectification_right")):
+        rv = np.degrees(cv2.Rodrigues(R)[0].reshape(3))
+        np.testing.assert_allclose([d[key]["x_deg"], d[key]["y_deg"], d[key]["z_deg"]], rv, atol=1e-6)
 
 
 def test_calib_show_prints_what_was_read(tmp_path, ours, capsys):
