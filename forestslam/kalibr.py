@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 import yaml
+from pydantic import ValidationError
 
-from forestslam.config import CalibrationConfig, CameraConfig, ConfigError, load_config
+from forestslam.config import CalibrationConfig, CameraConfig, check_rigid, load_calibration_dict
 from forestslam.errors import UserError
 from frontend.geometry import inv_T, rotation_angle_deg
 
@@ -46,17 +47,14 @@ def is_camchain(data: Any) -> bool:
 
 
 def _matrix(value: Any, path: Path, key: str) -> np.ndarray:
+    """A 4x4 rigid transform from the file (config.check_rigid's checks), else a UserError naming `key`."""
     try:
         T = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise UserError(f"{path}: {key} must be a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4):
-        raise UserError(f"{path}: {key} must be a 4x4 matrix, got shape {T.shape}")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        raise UserError(f"{path}: {key}: last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise UserError(f"{path}: {key}: the rotation part is not a rotation matrix")
+        if T.shape != (4, 4):
+            raise ValueError(f"must be a 4x4 matrix, got shape {T.shape}")
+        check_rigid(T.tolist())
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{path}: {key}: {e}") from None
     return T
 
 
@@ -122,8 +120,15 @@ def camchain_to_config(data: dict[str, Any], path: str | os.PathLike = "<camchai
     try:
         return CalibrationConfig(left=left, right=right, T_left_right=T_left_right.tolist(),
                                  T_body_cam=T_body_cam.tolist(), body_name=body)
-    except ValueError as e:   # pydantic's ValidationError is a ValueError
-        raise UserError(f"{path}: {e}") from None
+    except ValidationError as e:   # our calibration checks, named by the Kalibr keys they come from
+        names = {"left": "cam0", "right": "cam1", "T_left_right": "cam1.T_cn_cnm1 (inverted)",
+                 "T_body_cam": "cam0.T_cam_imu (inverted)"}
+        parts = []
+        for err in e.errors():
+            loc = [str(x) for x in err["loc"]]
+            key = ".".join([names.get(loc[0], loc[0])] + loc[1:]) if loc else "<root>"
+            parts.append(f"{key}: {err['msg'].removeprefix('Value error, ')}")
+        raise UserError(f"{path}: " + "; ".join(parts)) from None
 
 
 def file_layout(path: str | os.PathLike) -> str:
@@ -140,10 +145,7 @@ def read_calibration(path: str | os.PathLike) -> CalibrationConfig:
         cal = camchain_to_config(data, path)
         log.info("%s: Kalibr camchain (cam0 = left, cam1 = right, body %s)", path, cal.body_name)
         return cal
-    cal = load_config(None, calibration=path).calibration
-    if cal is None:
-        raise ConfigError(f"{path}: no calibration in the file")
-    return cal
+    return CalibrationConfig.model_validate(load_calibration_dict(path))
 
 
 def read_T_body_cam(path: str | os.PathLike) -> tuple[np.ndarray, str]:

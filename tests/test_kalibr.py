@@ -165,3 +165,10 @@ def test_run_takes_a_kalibr_camchain_and_a_body_transform(tmp_path):
     assert (out / "trajectory_odometry.tum").is_file()
     m = yaml.safe_load((out / "metrics.json").read_text())
     assert m["trajectories"]["odometry"]["ate_rmse_m"] < 0.05      # ground truth mapped with the right body
+
+
+def test_a_bad_matrix_is_named_by_its_kalibr_key(tmp_path, ours):
+    d = camchain(ours, imu=True)
+    d["cam0"]["T_cam_imu"][0][0] = 2.0                                   # not a rotation any more
+    with pytest.raises(UserError, match=r"c.yaml: cam0.T_cam_imu: rotation is not orthonormal"):
+        read_calibration(write(tmp_path / "c.yaml", d))

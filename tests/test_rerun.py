@@ -17,7 +17,7 @@ def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("rr")
     res = synthesize(d / "seq", "r", frames=8, trajectory="loop", seed=3, scale=0.25, progress=False,
                      still_s=0.2, map_spacing=0.1, map_radius=8.0)
-    rrd = d / "run.rrd"
+    rrd = d / "run" / "run.rrd"          # inside --out: written into the run's temporary folder, moved with it
     rc = main(["run", "--bag", str(res["bag"]), "--out", str(d / "run"), "--features", "orb+bf", "--rerun", str(rrd),
                "--set", "mapping.bag_format=mcap", "--quiet"])
     assert rc == 0
@@ -29,6 +29,7 @@ def test_recording_holds_the_expected_entities(recorded):
 
     d, rrd = recorded
     assert [p.name for p in rrd.parent.glob("*.rrd")] == ["run.rrd"] and not list(rrd.parent.glob(".*tmp*"))
+    assert (rrd.parent / "metrics.json").is_file() and not list(d.glob(".run.partial-*"))
     reader = rr.chunk.RrdReader(rrd)
     assert len(reader.recordings()) == 1
     timelines: dict[str, set] = {}

@@ -20,6 +20,8 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", type=Path, help="calibration YAML, ours or a Kalibr camchain (default: config, or <bag>.calib.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set features.max_keypoints=2048 (repeatable)")
+    p.add_argument("--skip-corrupt", action="store_true",
+                   help="skip unreadable (corrupt) bag chunks and count the frames lost, instead of stopping")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -38,6 +40,8 @@ def config_from_args(args: argparse.Namespace):
         overrides.append(f"dataset.max_frames={args.max_frames}")
     if args.device:
         overrides.append(f"device={args.device}")
+    if getattr(args, "skip_corrupt", False):
+        overrides.append("dataset.skip_corrupt=true")
     return load_config(args.config, overrides)
 
 
@@ -132,7 +136,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = calibration_from_args(cfg, args)
     if args.rerun is not None and args.rerun.suffix != ".rrd":
         raise UserError(f"--rerun {args.rerun}: a Rerun recording file ends in .rrd")
-    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, rerun=args.rerun)
+    metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, overwrite=args.overwrite,
+                           rerun=args.rerun)
     print_summary(metrics, args.out)
     return 0
 
@@ -141,7 +146,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run SLAM on a bag or image folder: trajectories, map, metrics, report",
                        description="Run the pipeline on one sequence and write everything into --out.")
     p.add_argument("--bag", "-b", type=Path, required=True, help="ROS1/ROS2 bag or image folder")
-    p.add_argument("--out", "-o", type=Path, required=True, help="output folder")
+    p.add_argument("--out", "-o", type=Path, required=True,
+                   help="output folder (written when the run is complete; an earlier run there is refused)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier run in --out (as a whole)")
     add_common_run_args(p)
     p.add_argument("--body-from-cam", type=Path, metavar="FILE",
                    help="T_body_cam (left camera in the body frame) replacing the calibration's: a YAML 4x4 "
