@@ -96,3 +96,11 @@ def test_run_folder_trajectories_are_added(files, capsys):
     md = capsys.readouterr().out
     assert float(_row(md, "forestslam-odometry")[3]) == 0.0 and float(_row(md, "forestslam-ba")[3]) == 0.0
     assert "forestslam-slam" not in md
+
+
+def test_an_earlier_comparison_is_refused_without_overwrite(files, capsys):
+    args = ["compare", "--gt", str(files / "gt.tum"), "--est", f"c={files / 'copy.tum'}", "--out", str(files / "o")]
+    assert main(args) == 0
+    assert main(args) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(args + ["--overwrite"]) == 0

@@ -28,7 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--est", nargs="+", default=[], metavar="NAME=FILE", help="estimates, each named")
     p.add_argument("--run", type=Path, metavar="RUN_DIR",
                    help="a forest-slam run folder: adds its odometry, BA and SLAM trajectories")
-    p.add_argument("--out", type=Path, help="folder for compare.md, compare.html, metrics.json and the pictures")
+    p.add_argument("--out", type=Path, help="folder for compare.md, compare.html, metrics.json and the pictures "
+                                            "(written when complete; an earlier one there is refused)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier comparison in --out (as a whole)")
     p.add_argument("--format", choices=FORMATS, default="tum", help="format of the --est files (default tum)")
     p.add_argument("--gt-format", choices=("auto",) + FORMATS, default="auto",
                    help="format of the --gt file (default: from its first line: 8 numbers TUM, 12 KITTI, "
@@ -114,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
     from forestslam.trajectory import Trajectory
 
     notes: list[str] = []
+    if args.out:
+        from forestslam.runfolder import check_output_folder
+
+        check_output_folder(args.out, args.overwrite)
     est_files = parse_estimates(args.est)
     if not est_files and args.run is None:
         raise UserError("nothing to compare: give --est NAME=FILE ... and/or --run RUN_DIR")
@@ -168,23 +174,22 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         from forestslam.plots import write_standard_plots
         from forestslam.report import build_compare_html
+        from forestslam.runfolder import output_folder
         from frontend.io import write_text_atomic
 
-        out = args.out
-        out.mkdir(parents=True, exist_ok=True)
         trajs = {r.name: r.to_dict() for r in rows}
-        write_text_atomic(out / "metrics.json", json.dumps(
-            {"ground_truth": str(args.gt), "rpe_segment_m": seg, "trajectories": trajs,
-             "files": {n: str(p) for n, p in est_files.items()}, "run": str(args.run) if args.run else None,
-             "notes": notes}, indent=2) + "\n")
-        write_text_atomic(out / "compare.md", table)
-        pics = write_standard_plots(out, rows)
-        order = ["trajectory_topdown.png", "trajectory_xyz_speed.png", "rpe_along_path.png"]
-        pics = sorted(pics, key=lambda p: (order.index(p.name) if p.name in order else len(order), p.name))
-        page = out / "compare.html"
-        write_text_atomic(page, build_compare_html(args.gt.name, trajs, pics, out, columns=COMPARE_COLUMNS,
-                                                   notes=notes + [f"ground truth: {args.gt}"]))
-        print(f"report: {page.resolve()}")
+        with output_folder(args.out, args.overwrite, "compare") as out:
+            write_text_atomic(out / "metrics.json", json.dumps(
+                {"ground_truth": str(args.gt), "rpe_segment_m": seg, "trajectories": trajs,
+                 "files": {n: str(p) for n, p in est_files.items()}, "run": str(args.run) if args.run else None,
+                 "notes": notes}, indent=2) + "\n")
+            write_text_atomic(out / "compare.md", table)
+            pics = write_standard_plots(out, rows)
+            order = ["trajectory_topdown.png", "trajectory_xyz_speed.png", "rpe_along_path.png"]
+            pics = sorted(pics, key=lambda p: (order.index(p.name) if p.name in order else len(order), p.name))
+            write_text_atomic(out / "compare.html", build_compare_html(
+                args.gt.name, trajs, pics, out, columns=COMPARE_COLUMNS, notes=notes + [f"ground truth: {args.gt}"]))
+        print(f"report: {(args.out / 'compare.html').resolve()}")
     n_bad = sum(1 for r in rows if r.ate_rmse_m is None)
     if n_bad:
         log.warning("%d of %d trajectories could not be evaluated (see the notes under the table)", n_bad, len(rows))
