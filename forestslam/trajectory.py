@@ -157,6 +157,11 @@ class Trajectory:
                 T[:3, :] = np.array([float(x) for x in parts]).reshape(3, 4)
             except ValueError:
                 raise TrajectoryError(f"{p}:{n}: not a number in {s!r}") from None
+            if not np.isfinite(T).all():
+                raise TrajectoryError(f"{p}:{n}: NaN or infinite value")
+            err = float(np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max())
+            if err > QUAT_NORM_TOL or np.linalg.det(T[:3, :3]) < 0:
+                raise TrajectoryError(f"{p}:{n}: the 3x3 part is not a rotation (max |R^T R - I| = {err:.3g})")
             poses.append(T)
         if not poses:
             raise TrajectoryError(f"{p}: no poses")
@@ -186,6 +191,14 @@ class Trajectory:
                 v = np.array([float(x) for x in parts[1:8]])
             except ValueError:
                 raise TrajectoryError(f"{p}:{n}: not a number in {s!r}") from None
+            if not np.isfinite(v).all():
+                raise TrajectoryError(f"{p}:{n}: NaN or infinite value")
+            qn = float(np.linalg.norm(v[3:7]))
+            if abs(qn - 1.0) > QUAT_NORM_TOL:
+                raise TrajectoryError(f"{p}:{n}: quaternion (qw qx qy qz) has norm {qn:.6g}, not 1")
+            if stamps and not ns * 1e-9 > stamps[-1]:
+                raise TrajectoryError(f"{p}:{n}: timestamp {ns} ns does not follow the previous one; stamps must "
+                                      f"strictly increase")
             stamps.append(ns * 1e-9)
             poses.append(T_from_tum_row(np.concatenate([v[:3], v[4:7], v[3:4]])))   # w x y z -> x y z w
         if not stamps:

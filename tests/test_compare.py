@@ -104,3 +104,16 @@ def test_an_earlier_comparison_is_refused_without_overwrite(files, capsys):
     assert main(args) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert main(args + ["--overwrite"]) == 0
+
+
+def test_bad_kitti_and_euroc_rows_are_named(files):
+    from forestslam.trajectory import TrajectoryError
+
+    bad = files / "bad.kitti"
+    bad.write_text("2 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(TrajectoryError, match=r"bad.kitti:1: the 3x3 part is not a rotation"):
+        Trajectory.read_kitti(bad, [0.0])
+    bad = files / "bad.csv"
+    bad.write_text("1000,0,0,0,1,0,0,0\n1000,0,0,0,1,0,0,0\n")
+    with pytest.raises(TrajectoryError, match=r"bad.csv:2: timestamp 1000 ns does not follow"):
+        Trajectory.read_euroc(bad)
