@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from forestslam.calibration import StereoCalibration
-from forestslam.config import CalibrationConfig, Config, dump_config, load_calibration_dict
+from forestslam.config import Config, dump_config
 from forestslam.errors import UserError
 from forestslam.trajectory import Trajectory
 from frontend.geometry import inv_T
@@ -42,7 +42,9 @@ log = logging.getLogger("forestslam.pipeline")
 def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | None = None) -> StereoCalibration | None:
     """Calibration from an explicit file, else the config, else `<stem>.calib.yaml` beside the sequence."""
     if calibration_file is not None:
-        return StereoCalibration.from_config(CalibrationConfig.model_validate(load_calibration_dict(calibration_file)))
+        from forestslam.kalibr import read_calibration   # our layout or a Kalibr camchain
+
+        return StereoCalibration.from_config(read_calibration(calibration_file))
     if cfg.calibration is not None:
         return StereoCalibration.from_config(cfg.calibration)
     return None  # the sequence reader looks beside the bag
@@ -133,13 +135,14 @@ def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, closer, cfg: 
 
 def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
                  calibration_file: str | os.PathLike | None = None, overwrite: bool = False,
-                 atomic: bool = True) -> dict[str, Any]:
+                 atomic: bool = True, rerun: str | os.PathLike | None = None) -> dict[str, Any]:
     """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`.
 
     With `atomic` (the default) the run is written into a temporary folder beside `out` and
     renamed onto it when complete (forestslam.runfolder): a folder holding an earlier run is
     refused unless `overwrite`; a failed or interrupted run leaves `out` as it was. `atomic=False`
-    writes straight into `out` (for sweeps, whose study folder is atomic as a whole)."""
+    writes straight into `out` (for sweeps, whose study folder is atomic as a whole).
+    `rerun`: also write a Rerun recording (.rrd) there (forestslam.rerun_out)."""
     from forestslam.runfolder import check_output_folder, output_folder
     from forestslam.sequence import open_sequence
 
@@ -155,20 +158,32 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     if atomic:
         check_output_folder(out, overwrite)
     if not atomic:
-        return _run_logged(cfg, seq, fe, bag, out, progress, out)
+        return _run_logged(cfg, seq, fe, bag, out, progress, out, rerun)
     with output_folder(out, overwrite, "run") as tmp:
-        metrics = _run_logged(cfg, seq, fe, bag, tmp, progress, out)
+        metrics = _run_logged(cfg, seq, fe, bag, tmp, progress, out, rerun)
     log.info("run written: %s", out)
     return metrics
 
 
-def _run_logged(cfg: Config, seq, fe, bag: Path, folder: Path, progress: bool, out: Path) -> dict[str, Any]:
+def _inside(path: str | os.PathLike | None, out: Path, folder: Path) -> Path | None:
+    """`path`, moved into the folder being written when it lies inside `out` (e.g. `--rerun OUT/run.rrd`)."""
+    if path is None:
+        return None
+    p = Path(path).absolute()
+    try:
+        return folder / p.relative_to(out.absolute())
+    except ValueError:
+        return p
+
+
+def _run_logged(cfg: Config, seq, fe, bag: Path, folder: Path, progress: bool, out: Path,
+                rerun=None) -> dict[str, Any]:
     """`_run` into `folder` with config.yaml and run.log there; failures and interruptions are logged."""
     folder.mkdir(parents=True, exist_ok=True)
     write_text_atomic(folder / "config.yaml", dump_config(cfg))
     with _RunLog(folder / "run.log"):
         try:
-            return _run(cfg, seq, fe, bag, folder, progress)
+            return _run(cfg, seq, fe, bag, folder, progress, _inside(rerun, out, folder))
         except KeyboardInterrupt:
             log.error("run interrupted (SIGINT/KeyboardInterrupt); %s was not written, the partial outputs "
                       "in %s are incomplete", out, folder)
@@ -294,8 +309,9 @@ def _close_loops(st: Stages, kf: Keyframe, state: RunState) -> None:
         state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
 
 
-def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: bool) -> None:
-    """Every frame through Tracking; every keyframe through the other stages."""
+def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: bool, recorder=None) -> None:
+    """Every frame through Tracking; every keyframe through the other stages (and both, when
+    asked, into the Rerun recording)."""
     from frontend.degrade import apply_degradation
 
     calib = seq.calibration
@@ -313,8 +329,14 @@ def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: boo
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
         state.frames.append(_FrameRecord.from_result(res))
+        if recorder is not None:
+            recorder.log_frame(res, frame, {"rectify": state.timings["rectify_ms"][-1],
+                                            "track": state.timings["track_ms"][-1]})
         if res.keyframe is not None:
             _on_keyframe(st, res.keyframe, state)
+            if recorder is not None:
+                recorder.log_keyframe(res.keyframe, len(state.loops), {k[:-3]: state.timings[k][-1] for k in (
+                    "map_insert_ms", "local_ba_total_ms", "loop_total_ms") if k in state.timings})
         res.disparity = None
         bar.update(1)
         bar.set_postfix(kf=len(state.kf_stamps), loops=len(state.loops), status=res.status, refresh=False)
@@ -391,7 +413,7 @@ def _timing_metrics(state: RunState, t_start: float) -> dict[str, Any]:
     return timings
 
 
-def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str, Any]:
+def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None) -> dict[str, Any]:
     t_start = time.perf_counter()
     calib = seq.calibration
     camera = calib.rectified_camera
@@ -400,8 +422,13 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
              camera.height, cfg.features.name, cfg.mode)
     _log_stamp_gaps(seq, cfg)
     st = build_stages(cfg, fe, camera)
+    recorder = None
+    if rerun is not None:
+        from forestslam.rerun_out import RerunRecorder
+
+        recorder = RerunRecorder(rerun, camera)
     state = RunState()
-    _track_sequence(cfg, seq, st, state, progress)
+    _track_sequence(cfg, seq, st, state, progress, recorder)
     if not state.frames:
         raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
     check_tracking_health(dict(getattr(st.tracking, "stats", {})), len(state.frames),
@@ -426,6 +453,10 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool) -> dict[str
         outputs.write_local_ba(out, st.local_mapping.stats)
     outputs.write_plots(out, cam_traj, gt, [(lp["i"], lp["j"]) for lp in state.loops], state.kf_frame_index,
                         metrics)
+    if recorder is not None:
+        gt_w = None if gt is None else gt.transformed(T_left=inv_T(outputs.alignment_transform(cam_traj[best], gt)))
+        recorder.log_final(cam_traj, ground_truth=gt_w, keyframe_poses=kf_poses_by_name, best=best,
+                           loops=[(lp["i"], lp["j"]) for lp in state.loops], map_ply=out / "map.ply")
     outputs.write_json(out / "metrics.json", metrics)
     outputs.write_report(out)
     log.info("run finished in %.1f s", metrics["timings"]["total_s"])

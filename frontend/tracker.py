@@ -333,7 +333,7 @@ class Tracker(FrameSkipper):
         self._last = cur
         self._flow = _Flow(idx[inl], uv[inl].astype(np.float32), grey, fl.best_inliers)
         return FrameResult(frame.index, frame.stamp, T_w_c.copy(), True, "ok", len(idx), n_inl, ref_kf_id=kf.id,
-                           T_kf_c=T_kf_c.copy())
+                           T_kf_c=T_kf_c.copy(), uv_tracked=uv[inl].astype(np.float32))
 
     def _track_frame(self, cur: _Frame, disparity: np.ndarray | None, timings: dict[str, float],
                      force_keyframe: bool = False) -> FrameResult:
@@ -358,15 +358,17 @@ class Tracker(FrameSkipper):
         new_kf = (force_keyframe or not att.ok
                   or self._wants_keyframe(cur, T_kf_c, len(kf_matches), att.parallax_px, self._kf_best_inliers))
         self._last = cur
+        uv_tracked = None if att.uv_cur is None else att.uv_cur[kf_matches.idx1].astype(np.float32)
         if new_kf:
             assoc = self._association_matches(kf, cur, att, T_kf_c) if att.ok else kf_matches
             assoc = self._refine_against_anchors(cur, att, assoc, T_kf_c, timings)
             self._adopt_refined(cur, att, assoc, disparity)
             k = self._make_keyframe(cur, kf, assoc, T_kf_c, disparity)
             return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
-                               ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity)
+                               ref_kf_id=k.id, T_kf_c=np.eye(4), keyframe=k, disparity=disparity,
+                               uv_tracked=uv_tracked)
         return FrameResult(cur.index, cur.stamp, T_w_c.copy(), True, "ok", att.n_matches, len(kf_matches),
-                           ref_kf_id=kf.id, T_kf_c=T_kf_c.copy(), disparity=disparity)
+                           ref_kf_id=kf.id, T_kf_c=T_kf_c.copy(), disparity=disparity, uv_tracked=uv_tracked)
 
     def _recover(self, cur: _Frame, att: _Attempt, timings: dict[str, float]
                  ) -> tuple[np.ndarray, np.ndarray, Matches] | None:

@@ -158,6 +158,7 @@ class FrameResult:
     keyframe: Keyframe | None = None
     disparity: np.ndarray | None = None   # HxW float32 (NaN invalid) of this frame, when computed; transient
     timings_ms: dict[str, float] = field(default_factory=dict)
+    uv_tracked: np.ndarray | None = None  # (N,2) rectified-left pixels of the keypoints the pose rests on
 
 
 @dataclass
