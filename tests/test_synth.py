@@ -216,3 +216,22 @@ def test_loop_and_figure8_revisit_their_places():
     b = w.T_w_left[r["b"][0]:r["b"][1] + 1]
     near = np.linalg.norm(b[:, None, :3, 3] - a[None, :, :3, 3], axis=2).min(axis=1)
     assert r["a"][0] == 0 and r["b"][1] == 399 and near.max() < 0.06
+
+
+def test_synth_refuses_to_overwrite_a_sequence_unless_asked(tmp_path, capsys):
+    """A second `synth` of the same name into the same folder is refused (exit 2, one line naming
+    the sequence); other files that share the name's prefix are not the sequence's; --overwrite
+    replaces it."""
+    from forestslam.cli import main
+
+    args = ["synth", "--out", str(tmp_path), "--name", "s", "--frames", "3", "--scale", "0.25", "--seed", "1",
+            "--workers", "1", "--no-progress"]
+    (tmp_path / "s.log").write_text("a note of the user's\n")
+    assert main(args) == 0
+    meta = (tmp_path / "s.meta.json").read_bytes()
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sequence 's' is already there" in err[0] and "s.log" not in err[0]
+    assert main(args[:-5] + ["--seed", "2", "--workers", "1", "--no-progress", "--overwrite"]) == 0
+    assert (tmp_path / "s.meta.json").read_bytes() != meta and (tmp_path / "s.log").exists()

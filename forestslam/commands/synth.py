@@ -7,19 +7,20 @@ import os
 
 
 def _synthesize_atomic(args: argparse.Namespace) -> dict:
-    """`synthesize` into a temporary folder beside --out; the sequence's files (NAME.*) are moved
-    into --out only when all are written. Existing NAME.* files are refused unless --overwrite."""
+    """`synthesize` into a temporary folder beside --out; the sequence's files (NAME.bag, NAME.gt.tum,
+    ...) are moved into --out only when all are written. Existing ones are refused unless --overwrite."""
     import shutil
     from pathlib import Path
 
     from forestslam.errors import UserError
     from forestslam.runfolder import output_folder
     from forestslam.synth import synthesize
+    from forestslam.synth.writer import sequence_files
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder (choose a folder name)")
-    old = sorted(out.glob(f"{args.name}.*")) if out.is_dir() else []
+    old = [p for p in sequence_files(out, args.name).values() if p.exists()] if out.is_dir() else []
     if old and not args.overwrite:
         raise UserError(f"--out {out}: sequence {args.name!r} is already there ({', '.join(p.name for p in old)}); "
                         f"give --overwrite to replace it, or choose another --name")

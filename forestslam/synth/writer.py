@@ -28,6 +28,15 @@ log = logging.getLogger(__name__)
 
 GENERATOR = "forestslam.synth/1"
 
+SEQUENCE_FILES = (("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
+                  ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))
+
+
+def sequence_files(out_dir: str | os.PathLike, name: str) -> dict[str, Path]:
+    """The files `synthesize` writes for sequence `name` in `out_dir`, by key."""
+    return {k: Path(out_dir) / f"{name}{ext}" for k, ext in SEQUENCE_FILES}
+
+
 _worker_world: ForestWorld | None = None
 
 
@@ -104,9 +113,7 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     world.scene  # noqa: B018 -- build the scene now, for the timing below
     calib = world.calibration
     t_world = time.perf_counter() - t_start
-    paths = {k: out / f"{name}{ext}" for k, ext in (
-        ("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
-        ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))}
+    paths = sequence_files(out, name)
 
     comment = [f"synthetic forest {trajectory}, seed {seed}, scale {scale}; T_body_cam in {paths['calib'].name}"]
     Trajectory(world.stamps, world.T_w_body, "body", comment).write_tum(paths["gt"])
