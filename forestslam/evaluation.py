@@ -133,7 +133,7 @@ def evaluate(est: Trajectory, gt: Trajectory, *, segment_m: float, mono: bool = 
              max_diff: float = MAX_DIFF_S) -> TrajectoryMetrics:
     """Median/mean/RMSE RPE over `segment_m` segments and ATE of `est` against `gt` (see module doc)."""
     from evo import EvoException
-    from evo.core import metrics, sync
+    from evo.core import sync
 
     m = TrajectoryMetrics(name=name, segment_m=float(segment_m), n_est=len(est), n_gt=len(gt),
                           alignment="sim3" if mono else "se3")
@@ -149,73 +149,110 @@ def evaluate(est: Trajectory, gt: Trajectory, *, segment_m: float, mono: bool = 
     m.n_matched = int(est_s.num_poses)
     m.path_length_m = float(gt_s.path_length) if gt_s.num_poses > 1 else 0.0
 
-    # --- ATE -------------------------------------------------------------------------------
-    est_a = copy.deepcopy(est_s)
-    T_align = np.eye(4)
-    ape_err = None
-    if m.n_matched < 3:
-        reasons.append(f"ATE needs >= 3 matched poses, got {m.n_matched}")
-    else:
-        try:
-            R, t, s = est_a.align(gt_s, correct_scale=mono)
-            m.scale = float(s)
-            T_align[:3, :3], T_align[:3, 3] = s * R, t
-            ape = metrics.APE(metrics.PoseRelation.translation_part)
-            ape.process_data((gt_s, est_a))
-            st = _stats(ape)
-            m.ate_rmse_m, m.ate_mean_m, m.ate_median_m, m.ate_max_m = st["rmse"], st["mean"], st["median"], st["max"]
-            ape_err = np.asarray(ape.error, dtype=float)
-        except EvoException as e:
-            reasons.append(f"ATE alignment failed: {e}")
-            est_a = copy.deepcopy(est_s)
+    est_a, T_align, ape_err = _ate(m, gt_s, est_s, mono, reasons)
     m.est_path_length_m = float(est_a.path_length) if est_a.num_poses > 1 else 0.0
-
-    # --- RPE -------------------------------------------------------------------------------
     # evo_rpe: no alignment for stereo; Sim(3) alignment (-as) for mono.
     if mono:
         est_r = est_a if m.ate_rmse_m is not None else None
     else:
         est_r = est_s
+    pairs, rpe_err = _rpe(m, gt_s, est_r, segment_m, reasons)
+
+    m.detail = _detail(gt_s, est_s, est_a, ape_err, pairs, rpe_err, T_align)
+    m.reason = "; ".join(reasons) or None
+    if m.reason:
+        log.warning("%s: %s", name or "trajectory", m.reason)
+    return m
+
+
+def _ate(m: TrajectoryMetrics, gt_s, est_s, mono: bool, reasons: list[str]):
+    """ATE of the associated estimate into `m` (`reasons` gets why not): returns the aligned
+    estimate (a copy of `est_s` when alignment failed), the alignment and the per-pose errors."""
+    from evo import EvoException
+    from evo.core import metrics
+
+    est_a = copy.deepcopy(est_s)
+    T_align = np.eye(4)
+    ape_err = None
+    if m.n_matched < 3:
+        reasons.append(f"ATE needs >= 3 matched poses, got {m.n_matched}")
+        return est_a, T_align, ape_err
+    try:
+        R, t, s = est_a.align(gt_s, correct_scale=mono)
+        m.scale = float(s)
+        T_align[:3, :3], T_align[:3, 3] = s * R, t
+        ape = metrics.APE(metrics.PoseRelation.translation_part)
+        ape.process_data((gt_s, est_a))
+        st = _stats(ape)
+        m.ate_rmse_m, m.ate_mean_m, m.ate_median_m, m.ate_max_m = st["rmse"], st["mean"], st["median"], st["max"]
+        ape_err = np.asarray(ape.error, dtype=float)
+    except EvoException as e:
+        reasons.append(f"ATE alignment failed: {e}")
+        est_a = copy.deepcopy(est_s)
+    return est_a, T_align, ape_err
+
+
+def _rpe_metric(gt_s, est_r, segment_m: float, all_pairs: bool):
+    """evo's RPE (point distance error ratio over `segment_m` m of estimated path), processed."""
+    from evo.core import metrics
+
+    rpe = metrics.RPE(metrics.PoseRelation.point_distance_error_ratio, delta=float(segment_m),
+                      delta_unit=metrics.Unit.meters, rel_delta_tol=REL_DELTA_TOL,
+                      all_pairs=all_pairs, pairs_from_reference=False)
+    rpe.process_data((gt_s, est_r))
+    return rpe
+
+
+def _segment_pairs(est_r, segment_m: float, delta_ids) -> np.ndarray:
+    """(M,2) start and end indices of the consecutive RPE segments whose ends are `delta_ids`."""
+    ids = list(delta_ids)
+    # evo keeps only the end index j of each consecutive pair; starts are the previous ends.
+    from evo.core.filters import filter_pairs_by_path
+
+    all_pairs = filter_pairs_by_path(est_r.poses_se3, float(segment_m), float(segment_m) * REL_DELTA_TOL)
+    kept = set(ids)
+    return np.array([p for p in all_pairs if p[1] in kept], dtype=int).reshape(-1, 2)
+
+
+def _rpe(m: TrajectoryMetrics, gt_s, est_r, segment_m: float, reasons: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """RPE of `est_r` (None: the mono alignment failed) into `m` (`reasons` gets why not):
+    returns the segments' index pairs and errors."""
+    from evo import EvoException
+    from evo.core import metrics
+
     pairs = np.zeros((0, 2), dtype=int)
     rpe_err = np.zeros(0)
     if est_r is None:
         reasons.append("RPE (mono) needs the Sim(3) alignment, which failed")
-    elif m.n_matched < 2:
+        return pairs, rpe_err
+    if m.n_matched < 2:
         reasons.append(f"RPE needs >= 2 matched poses, got {m.n_matched}")
-    else:
-        try:
-            rpe = metrics.RPE(metrics.PoseRelation.point_distance_error_ratio, delta=float(segment_m),
-                              delta_unit=metrics.Unit.meters, rel_delta_tol=REL_DELTA_TOL,
-                              all_pairs=False, pairs_from_reference=False)
-            rpe.process_data((gt_s, est_r))
-            if len(rpe.error) == 0:
-                raise metrics.MetricsException("no segment with a non-zero ground-truth length")
-            st = _stats(rpe)
-            m.rpe_median_pct, m.rpe_mean_pct, m.rpe_rmse_pct = st["median"], st["mean"], st["rmse"]
-            m.rpe_n_segments = int(len(rpe.error))
-            rpe_err = np.asarray(rpe.error, dtype=float)
-            ids = list(rpe.delta_ids)
-            # evo keeps only the end index j of each consecutive pair; starts are the previous ends.
-            from evo.core.filters import filter_pairs_by_path
+        return pairs, rpe_err
+    try:
+        rpe = _rpe_metric(gt_s, est_r, segment_m, all_pairs=False)
+        if len(rpe.error) == 0:
+            raise metrics.MetricsException("no segment with a non-zero ground-truth length")
+        st = _stats(rpe)
+        m.rpe_median_pct, m.rpe_mean_pct, m.rpe_rmse_pct = st["median"], st["mean"], st["rmse"]
+        m.rpe_n_segments = int(len(rpe.error))
+        rpe_err = np.asarray(rpe.error, dtype=float)
+        pairs = _segment_pairs(est_r, segment_m, rpe.delta_ids)
+        rpe_all = _rpe_metric(gt_s, est_r, segment_m, all_pairs=True)
+        if len(rpe_all.error):
+            m.rpe_all_pairs_median_pct = float(np.median(rpe_all.error))
+            m.rpe_all_pairs_n = int(len(rpe_all.error))
+    except EvoException as e:
+        est_len = float(est_r.path_length)
+        reasons.append(f"too short for one {segment_m:g} m RPE segment "
+                       f"(estimate path {est_len:.1f} m over {m.n_matched} matched poses)"
+                       if "empty index list" in str(e) else f"RPE failed: {e}")
+    return pairs, rpe_err
 
-            all_pairs = filter_pairs_by_path(est_r.poses_se3, float(segment_m), float(segment_m) * REL_DELTA_TOL)
-            kept = set(ids)
-            pairs = np.array([p for p in all_pairs if p[1] in kept], dtype=int).reshape(-1, 2)
-            rpe_all = metrics.RPE(metrics.PoseRelation.point_distance_error_ratio, delta=float(segment_m),
-                                  delta_unit=metrics.Unit.meters, rel_delta_tol=REL_DELTA_TOL,
-                                  all_pairs=True, pairs_from_reference=False)
-            rpe_all.process_data((gt_s, est_r))
-            if len(rpe_all.error):
-                m.rpe_all_pairs_median_pct = float(np.median(rpe_all.error))
-                m.rpe_all_pairs_n = int(len(rpe_all.error))
-        except EvoException as e:
-            est_len = float(est_r.path_length)
-            reasons.append(f"too short for one {segment_m:g} m RPE segment "
-                           f"(estimate path {est_len:.1f} m over {m.n_matched} matched poses)"
-                           if "empty index list" in str(e) else f"RPE failed: {e}")
 
+def _detail(gt_s, est_s, est_a, ape_err, pairs: np.ndarray, rpe_err: np.ndarray, T_align: np.ndarray) -> EvalDetail:
+    """The per-pose and per-segment arrays behind the metrics, for plots."""
     gt_dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt_s.positions_xyz, axis=0), axis=1))])
-    m.detail = EvalDetail(
+    return EvalDetail(
         stamps=np.asarray(est_s.timestamps, dtype=float),
         gt_positions=np.asarray(gt_s.positions_xyz, dtype=float),
         est_positions=np.asarray(est_a.positions_xyz, dtype=float),
@@ -225,10 +262,6 @@ def evaluate(est: Trajectory, gt: Trajectory, *, segment_m: float, mono: bool = 
         rpe_distances_m=gt_dist[pairs[:, 1]] if len(pairs) else np.zeros(0),
         T_align=T_align,
     )
-    m.reason = "; ".join(reasons) or None
-    if m.reason:
-        log.warning("%s: %s", name or "trajectory", m.reason)
-    return m
 
 
 def evaluate_many(trajectories: Mapping[str, Trajectory], gt: Trajectory, *, segment_m: float | None = None,
