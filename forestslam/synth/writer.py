@@ -80,20 +80,10 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks; `workers` > 1 renders
     the frames in that many processes (the shading is single-threaded numpy). Returns the written
     paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `meta_file`) and the metadata (`meta`)."""
-    from tqdm import tqdm
-
-    from forestslam.bagio import write_stereo_bag
     from forestslam.config import load_config
     from forestslam.paths import config_path
 
-    if trajectory not in KINDS:
-        raise ValueError(f"trajectory must be one of {', '.join(KINDS)}, got {trajectory!r}")
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    if not 0.0 <= exposure_jitter < 1.0:
-        raise ValueError(f"exposure jitter must be in [0, 1), got {exposure_jitter}")
-    if blur < 0:
-        raise ValueError(f"blur kernel size must be >= 0, got {blur}")
+    _check_arguments(frames, trajectory, blur, exposure_jitter)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dataset = load_config(config_path("botanic_garden.yaml")).dataset
@@ -102,38 +92,86 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     world_args, world_kwargs = (frames, trajectory, seed, scale), {"still_s": still_s, "nthreads": nthreads}
     world = ForestWorld(*world_args, **world_kwargs)
     world.scene  # noqa: B018 -- build the scene now, for the timing below
-    calib = world.calibration
     t_world = time.perf_counter() - t_start
-    paths = {k: out / f"{name}{ext}" for k, ext in (
-        ("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
-        ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))}
-
-    comment = [f"synthetic forest {trajectory}, seed {seed}, scale {scale}; T_body_cam in {paths['calib'].name}"]
-    Trajectory(world.stamps, world.T_w_body, "body", comment).write_tum(paths["gt"])
-    Trajectory(world.stamps, world.T_w_left, "left_camera", comment).write_tum(paths["gt_cam"])
-    calib_doc = {"calibration": calib.to_config().model_dump(mode="json")}
-    write_text_atomic(paths["calib"], "# written by forest-slam synth\n" + yaml.safe_dump(calib_doc, sort_keys=False))
+    paths = _sequence_paths(out, name)
+    _write_trajectories_and_calibration(world, paths, trajectory, seed, scale)
 
     t0 = time.perf_counter()
     points, colors = world.ground_truth_scan(map_spacing, map_radius, map_max_height)
     write_point_cloud_ply(paths["gt_map"], points, colors)
     t_map = time.perf_counter() - t0
 
-    def frame_stream():
-        images = _rendered_frames(world, world_args, world_kwargs, frames, blur, exposure_jitter, workers)
-        for i, (left, right) in tqdm(enumerate(images), total=frames, desc=f"synth {name}", unit="frame",
-                                     disable=not progress):
-            yield float(world.stamps[i]), left, right
-
-    gt_stream = ((float(t), T) for t, T in zip(world.gt_stamps, world.gt_T_w_body))
+    images = _frame_stream(world, world_args, world_kwargs, frames, blur, exposure_jitter, workers, name, progress)
     t0 = time.perf_counter()
-    counts = write_stereo_bag(paths["bag"], frame_stream(), gt_stream, left_topic=dataset.left_topic,
-                              right_topic=dataset.right_topic, gt_topic=dataset.gt_topic or "/gt_poses",
-                              encoding="rgb8", version="ros1")
+    counts = _write_bag(paths["bag"], world, images, dataset)
     t_render = time.perf_counter() - t0
 
-    w, h = calib.image_size
-    meta = {
+    gt_map = {"points": int(len(points)), "spacing_m": float(map_spacing), "radius_m": float(map_radius),
+              "max_height_m": float(map_max_height)}
+    meta = _metadata(world, dataset, paths, counts, gt_map, name=name, frames=frames, trajectory=trajectory,
+                     seed=seed, scale=scale, blur=blur, exposure_jitter=exposure_jitter, still_s=still_s)
+    write_text_atomic(paths["meta_file"], json.dumps(meta, indent=2) + "\n")
+    log.info("synthetic %s: %d frames in %.1f s (%.3f s/frame; world %.1f s, scan %.1f s), path %.1f m, %s",
+             name, frames, t_render, t_render / frames, t_world, t_map, world.path_length_m, paths["bag"])
+    return {**paths, "meta": meta, "timing_s": {"world": t_world, "gt_map": t_map, "frames": t_render}}
+
+
+def _check_arguments(frames: int, trajectory: str, blur: int, exposure_jitter: float) -> None:
+    """ValueError for a trajectory kind, frame count, exposure jitter or blur kernel out of range."""
+    if trajectory not in KINDS:
+        raise ValueError(f"trajectory must be one of {', '.join(KINDS)}, got {trajectory!r}")
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    if not 0.0 <= exposure_jitter < 1.0:
+        raise ValueError(f"exposure jitter must be in [0, 1), got {exposure_jitter}")
+    if blur < 0:
+        raise ValueError(f"blur kernel size must be >= 0, got {blur}")
+
+
+def _sequence_paths(out: Path, name: str) -> dict[str, Path]:
+    """The six files of sequence `name` in `out`, by role."""
+    return {k: out / f"{name}{ext}" for k, ext in (
+        ("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
+        ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))}
+
+
+def _write_trajectories_and_calibration(world: ForestWorld, paths: dict[str, Path], trajectory: str, seed: int,
+                                        scale: float) -> None:
+    """The body and left-camera ground truth (TUM) at the image stamps, and the calibration YAML."""
+    comment = [f"synthetic forest {trajectory}, seed {seed}, scale {scale}; T_body_cam in {paths['calib'].name}"]
+    Trajectory(world.stamps, world.T_w_body, "body", comment).write_tum(paths["gt"])
+    Trajectory(world.stamps, world.T_w_left, "left_camera", comment).write_tum(paths["gt_cam"])
+    calib_doc = {"calibration": world.calibration.to_config().model_dump(mode="json")}
+    write_text_atomic(paths["calib"], "# written by forest-slam synth\n" + yaml.safe_dump(calib_doc, sort_keys=False))
+
+
+def _frame_stream(world: ForestWorld, world_args: tuple, world_kwargs: dict, frames: int, blur: int,
+                  exposure_jitter: float, workers: int, name: str, progress: bool):
+    """(stamp, left, right) of every frame in order, rendered on demand, with a progress bar."""
+    from tqdm import tqdm
+
+    images = _rendered_frames(world, world_args, world_kwargs, frames, blur, exposure_jitter, workers)
+    for i, (left, right) in tqdm(enumerate(images), total=frames, desc=f"synth {name}", unit="frame",
+                                 disable=not progress):
+        yield float(world.stamps[i]), left, right
+
+
+def _write_bag(path: Path, world: ForestWorld, images, dataset) -> dict[str, int]:
+    """The ROS1 bag of the stereo `images` and the body poses at the ground-truth rate; message counts."""
+    from forestslam.bagio import write_stereo_bag
+
+    gt_stream = ((float(t), T) for t, T in zip(world.gt_stamps, world.gt_T_w_body))
+    return write_stereo_bag(path, images, gt_stream, left_topic=dataset.left_topic,
+                            right_topic=dataset.right_topic, gt_topic=dataset.gt_topic or "/gt_poses",
+                            encoding="rgb8", version="ros1")
+
+
+def _metadata(world: ForestWorld, dataset, paths: dict[str, Path], counts: dict[str, int], gt_map: dict, *,
+              name: str, frames: int, trajectory: str, seed: int, scale: float, blur: int, exposure_jitter: float,
+              still_s: float) -> dict[str, Any]:
+    """The contents of `<name>.meta.json`."""
+    w, h = world.calibration.image_size
+    return {
         "generator": GENERATOR,
         "name": name,
         "frames": int(frames),
@@ -157,11 +195,6 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
         "messages": counts,
         "world": {**world.scene.counts, "extent_m": [round(float(x), 6) for x in world.scene.extent],
                   "sun_dir": [round(float(x), 6) for x in world.sun_dir]},
-        "gt_map": {"points": int(len(points)), "spacing_m": float(map_spacing), "radius_m": float(map_radius),
-                   "max_height_m": float(map_max_height)},
+        "gt_map": gt_map,
         "files": {k: p.name for k, p in paths.items()},
     }
-    write_text_atomic(paths["meta_file"], json.dumps(meta, indent=2) + "\n")
-    log.info("synthetic %s: %d frames in %.1f s (%.3f s/frame; world %.1f s, scan %.1f s), path %.1f m, %s",
-             name, frames, t_render, t_render / frames, t_world, t_map, world.path_length_m, paths["bag"])
-    return {**paths, "meta": meta, "timing_s": {"world": t_world, "gt_map": t_map, "frames": t_render}}
