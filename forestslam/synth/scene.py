@@ -283,26 +283,59 @@ def build_scene(rng: np.random.Generator, path_xy: np.ndarray, terrain: Terrain,
                 log_density: float = 0.004, rock_density: float = 0.006, corridor: float = 1.5) -> ForestScene:
     """Build the forest on `terrain` around a robot path (N,2 xy samples); nothing stands within
     `corridor` m of it."""
-    lo = path_xy.min(axis=0)
-    hi = path_xy.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    half = np.maximum(0.5 * (hi - lo) + margin, 0.5 * min_size)
-    extent = (centre[0] - half[0], centre[0] + half[0], centre[1] - half[1], centre[1] + half[1])
+    extent = _scene_extent(path_xy, margin, min_size)
     path_tree = cKDTree(path_xy)
 
     def path_dist(xy: np.ndarray) -> np.ndarray:
         return path_tree.query(np.asarray(xy).reshape(-1, 2))[0]
 
-    parts = MeshParts()
-    tints: list[np.ndarray] = []
-    shifts: list[np.ndarray] = []
+    objs = _SceneObjects(rng)
+    extent, Z = _add_ground(objs, terrain, extent, ground_step)
+    area = (extent[1] - extent[0]) * (extent[3] - extent[2])
+    n_trunks, n_crowns = _add_trees(objs, terrain, extent, int(tree_density * area), path_dist, corridor)
+    count_bush = _add_bushes(objs, terrain, extent, int(bush_density * area), path_dist, corridor)
+    count_rock = _add_rocks(objs, terrain, extent, int(rock_density * area), path_dist, corridor)
+    count_log = _add_logs(objs, terrain, extent, int(log_density * area), path_dist, corridor)
 
-    def add(V, F, mat, N=None, uv=None, tint=(1.0, 1.0, 1.0)):
-        parts.add(V, F, mat, N, uv)
-        tints.append(np.asarray(tint, dtype=float))
-        shifts.append(rng.uniform(0, 50, 2))
+    parts = objs.parts
+    return ForestScene(
+        vertices=np.concatenate(parts.vertices), normals=np.concatenate(parts.normals),
+        uvs=np.concatenate(parts.uvs), faces=np.concatenate(parts.faces),
+        material=np.concatenate(parts.material), obj=np.concatenate(parts.obj),
+        obj_tint=np.stack(objs.tints), obj_shift=np.stack(objs.shifts), terrain=terrain, extent=extent,
+        counts={"trunks": n_trunks, "crowns": n_crowns, "bushes": count_bush, "rocks": count_rock,
+                "logs": count_log, "triangles": int(sum(len(f) for f in parts.faces))},
+        ground_z=Z, ground_step=ground_step)
 
-    # --- ground: regular grid heightfield
+
+@dataclass
+class _SceneObjects:
+    """The scene's objects as they are added: meshes, per-object tints and texture offsets."""
+
+    rng: np.random.Generator
+    parts: MeshParts = field(default_factory=MeshParts)
+    tints: list = field(default_factory=list)
+    shifts: list = field(default_factory=list)
+
+    def add(self, V, F, mat, N=None, uv=None, tint=(1.0, 1.0, 1.0)) -> None:
+        """Add one object; its texture offset is drawn from `rng` after the object's own draws."""
+        self.parts.add(V, F, mat, N, uv)
+        self.tints.append(np.asarray(tint, dtype=float))
+        self.shifts.append(self.rng.uniform(0, 50, 2))
+
+
+def _scene_extent(path_xy: np.ndarray, margin: float, min_size: float) -> tuple[float, float, float, float]:
+    """xmin, xmax, ymin, ymax: the path's bounding box grown by `margin`, at least `min_size` wide."""
+    lo = path_xy.min(axis=0)
+    hi = path_xy.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    half = np.maximum(0.5 * (hi - lo) + margin, 0.5 * min_size)
+    return (centre[0] - half[0], centre[0] + half[0], centre[1] - half[1], centre[1] + half[1])
+
+
+def _add_ground(objs: _SceneObjects, terrain: Terrain, extent, ground_step: float):
+    """The ground as a regular grid heightfield over `extent` (grown to whole cells): returns
+    that extent and the grid's heights."""
     nx = int(np.ceil((extent[1] - extent[0]) / ground_step))
     ny = int(np.ceil((extent[3] - extent[2]) / ground_step))
     extent = (extent[0], extent[0] + nx * ground_step, extent[2], extent[2] + ny * ground_step)
@@ -316,49 +349,67 @@ def build_scene(rng: np.random.Generator, path_xy: np.ndarray, terrain: Terrain,
     Ng /= np.linalg.norm(Ng, axis=1, keepdims=True)
     i = (np.arange(ny)[:, None] * (nx + 1) + np.arange(nx)[None, :]).ravel()
     Fg = np.concatenate([np.stack([i, i + 1, i + nx + 2], axis=1), np.stack([i, i + nx + 2, i + nx + 1], axis=1)])
-    add(Vg, Fg, GROUND, Ng, Vg[:, :2])
+    objs.add(Vg, Fg, GROUND, Ng, Vg[:, :2])
+    return extent, Z
 
-    area = (extent[1] - extent[0]) * (extent[3] - extent[2])
 
-    # --- trees: trunks (tapered, slightly tilted cones with a flared foot) and crowns
-    n_trees = int(tree_density * area)
+def _add_trees(objs: _SceneObjects, terrain: Terrain, extent, n_trees: int, path_dist, corridor: float):
+    """Up to `n_trees` trees (a trunk, 60 % of them with a crown), 1.3 m apart, clear of the
+    corridor: returns the numbers of trunks and crowns."""
+    rng = objs.rng
     trees = _poisson_sample(rng, n_trees, extent, 1.3, lambda xy: path_dist(xy) > corridor + 0.6)
     radii = np.clip(rng.lognormal(np.log(0.22), 0.4, len(trees)), 0.1, 0.5)   # base radius (m)
     n_trunks = n_crowns = 0
     for (x, y), r in zip(trees, radii):
         if path_dist([x, y])[0] < corridor + 1.35 * r:   # the flared foot stays out of the corridor
             continue
-        height = rng.uniform(8.0, 15.0)
-        tilt = np.radians(rng.uniform(0.0, 6.0))
-        az = rng.uniform(0, 2 * np.pi)
-        axis = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
-        z0 = float(terrain.height(x, y))
-        p0 = np.array([x, y, z0 - 0.4])
-        top = rng.uniform(0.45, 0.7)
-        # flared foot, then a straight taper cut into short rings (tight boxes for the ray caster)
-        n_up = int(np.ceil((height - 2.1) / 1.5))
-        h_up = np.linspace(2.5, 0.4 + height, n_up + 1)
-        hs = np.concatenate([[0.0, 0.4, 0.9], h_up])
-        r_up = (1.0 - 0.1 * (1 - top)) + (top - (1.0 - 0.1 * (1 - top))) * (h_up - 2.5) / (h_up[-1] - 2.5)
-        rs = r * np.concatenate([[1.35, 1.3, 1.05], r_up])
-        seg = 18 if r < 0.25 else 24
-        V, F, N, uv = tapered_cylinder(p0, axis, hs, rs, seg, tuple(rng.uniform(0, 20, 2)), cap_end=True)
-        bark = rng.uniform(0.85, 1.15) * np.array([1.0, rng.uniform(0.9, 1.05), rng.uniform(0.85, 1.05)])
-        add(V, F, BARK, N, uv, bark)
+        p0, axis, height = _add_trunk(objs, terrain, x, y, r)
         n_trunks += 1
         if rng.random() < 0.6:  # a crown of a few leafy clumps around the top
-            top_p = p0 + (0.4 + height) * axis
-            tint = rng.uniform(0.8, 1.15) * np.array([rng.uniform(0.9, 1.1), 1.0, rng.uniform(0.9, 1.1)])
-            for _ in range(int(rng.integers(2, 5))):
-                cr = min(rng.uniform(1.0, 2.2), (height - 4.0) / 2.0)  # lowest leaves >= ~4 m up
-                c = top_p + np.array([*rng.normal(0, 0.8, 2), rng.uniform(-1.5, 0.3)])
-                Vc, Fc = blob(rng, c, np.array([cr, cr * rng.uniform(0.8, 1.2), cr * rng.uniform(0.6, 1.0)]),
-                              rings=11, seg=20, bumpiness=0.35)
-                add(Vc, Fc, CROWN, tint=tint)
+            _add_crown(objs, p0 + (0.4 + height) * axis, height)
             n_crowns += 1
+    return n_trunks, n_crowns
 
-    # --- bushes
-    n_bush = int(bush_density * area)
+
+def _add_trunk(objs: _SceneObjects, terrain: Terrain, x: float, y: float, r: float):
+    """A tapered, slightly tilted trunk with a flared foot, base radius `r`, standing at (x, y):
+    returns its foot point, axis and height."""
+    rng = objs.rng
+    height = rng.uniform(8.0, 15.0)
+    tilt = np.radians(rng.uniform(0.0, 6.0))
+    az = rng.uniform(0, 2 * np.pi)
+    axis = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+    z0 = float(terrain.height(x, y))
+    p0 = np.array([x, y, z0 - 0.4])
+    top = rng.uniform(0.45, 0.7)
+    # flared foot, then a straight taper cut into short rings (tight boxes for the ray caster)
+    n_up = int(np.ceil((height - 2.1) / 1.5))
+    h_up = np.linspace(2.5, 0.4 + height, n_up + 1)
+    hs = np.concatenate([[0.0, 0.4, 0.9], h_up])
+    r_up = (1.0 - 0.1 * (1 - top)) + (top - (1.0 - 0.1 * (1 - top))) * (h_up - 2.5) / (h_up[-1] - 2.5)
+    rs = r * np.concatenate([[1.35, 1.3, 1.05], r_up])
+    seg = 18 if r < 0.25 else 24
+    V, F, N, uv = tapered_cylinder(p0, axis, hs, rs, seg, tuple(rng.uniform(0, 20, 2)), cap_end=True)
+    bark = rng.uniform(0.85, 1.15) * np.array([1.0, rng.uniform(0.9, 1.05), rng.uniform(0.85, 1.05)])
+    objs.add(V, F, BARK, N, uv, bark)
+    return p0, axis, height
+
+
+def _add_crown(objs: _SceneObjects, top_p: np.ndarray, height: float) -> None:
+    """A crown of 2 to 4 leafy clumps around `top_p`, the top of a trunk `height` m tall."""
+    rng = objs.rng
+    tint = rng.uniform(0.8, 1.15) * np.array([rng.uniform(0.9, 1.1), 1.0, rng.uniform(0.9, 1.1)])
+    for _ in range(int(rng.integers(2, 5))):
+        cr = min(rng.uniform(1.0, 2.2), (height - 4.0) / 2.0)  # lowest leaves >= ~4 m up
+        c = top_p + np.array([*rng.normal(0, 0.8, 2), rng.uniform(-1.5, 0.3)])
+        Vc, Fc = blob(rng, c, np.array([cr, cr * rng.uniform(0.8, 1.2), cr * rng.uniform(0.6, 1.0)]),
+                      rings=11, seg=20, bumpiness=0.35)
+        objs.add(Vc, Fc, CROWN, tint=tint)
+
+
+def _add_bushes(objs: _SceneObjects, terrain: Terrain, extent, n_bush: int, path_dist, corridor: float) -> int:
+    """Of `n_bush` bushes at random places, those clear of the corridor: returns how many."""
+    rng = objs.rng
     bush_xy = np.stack([rng.uniform(extent[0], extent[1], n_bush), rng.uniform(extent[2], extent[3], n_bush)], axis=1)
     bush_r = rng.uniform(0.3, 1.1, n_bush)
     ok = path_dist(bush_xy) > corridor - 0.3 + 1.2 * bush_r
@@ -369,11 +420,15 @@ def build_scene(rng: np.random.Generator, path_xy: np.ndarray, terrain: Terrain,
         rz = r * rng.uniform(0.5, 0.9)
         c = np.array([x, y, float(terrain.height(x, y)) + 0.45 * rz])
         V, F = blob(rng, c, np.array([r, r * rng.uniform(0.7, 1.3), rz]), rings=9, seg=16, bumpiness=0.28)
-        add(V, F, BUSH, tint=rng.uniform(0.75, 1.2) * np.array([rng.uniform(0.85, 1.2), 1.0, rng.uniform(0.8, 1.1)]))
+        objs.add(V, F, BUSH,
+                 tint=rng.uniform(0.75, 1.2) * np.array([rng.uniform(0.85, 1.2), 1.0, rng.uniform(0.8, 1.1)]))
         count_bush += 1
+    return count_bush
 
-    # --- rocks
-    n_rock = int(rock_density * area)
+
+def _add_rocks(objs: _SceneObjects, terrain: Terrain, extent, n_rock: int, path_dist, corridor: float) -> int:
+    """Of `n_rock` rocks at random places, those clear of the corridor: returns how many."""
+    rng = objs.rng
     count_rock = 0
     for _ in range(n_rock):
         x, y = rng.uniform(extent[0], extent[1]), rng.uniform(extent[2], extent[3])
@@ -383,11 +438,15 @@ def build_scene(rng: np.random.Generator, path_xy: np.ndarray, terrain: Terrain,
         rz = r * rng.uniform(0.4, 0.8)
         c = np.array([x, y, float(terrain.height(x, y)) + 0.2 * rz])
         V, F = blob(rng, c, np.array([r, r * rng.uniform(0.7, 1.2), rz]), rings=8, seg=14, bumpiness=0.18)
-        add(V, F, ROCK, tint=rng.uniform(0.8, 1.2) * np.ones(3))
+        objs.add(V, F, ROCK, tint=rng.uniform(0.8, 1.2) * np.ones(3))
         count_rock += 1
+    return count_rock
 
-    # --- fallen logs: lying cylinders that follow the ground, capped
-    n_log = int(log_density * area)
+
+def _add_logs(objs: _SceneObjects, terrain: Terrain, extent, n_log: int, path_dist, corridor: float) -> int:
+    """Of `n_log` fallen logs (lying capped cylinders that follow the ground) at random places,
+    those clear of the corridor: returns how many."""
+    rng = objs.rng
     count_log = 0
     for _ in range(n_log):
         x, y = rng.uniform(extent[0], extent[1]), rng.uniform(extent[2], extent[3])
@@ -406,14 +465,6 @@ def build_scene(rng: np.random.Generator, path_xy: np.ndarray, terrain: Terrain,
         L = float(np.linalg.norm(ax))
         V, F, N, uv = tapered_cylinder(p_a, ax, np.array([0.0, L]), np.array([r, r * rng.uniform(0.8, 1.0)]), 16,
                                        tuple(rng.uniform(0, 20, 2)), cap_end=True, cap_start=True)
-        add(V, F, LOG, N, uv, rng.uniform(0.8, 1.15) * np.ones(3))
+        objs.add(V, F, LOG, N, uv, rng.uniform(0.8, 1.15) * np.ones(3))
         count_log += 1
-
-    return ForestScene(
-        vertices=np.concatenate(parts.vertices), normals=np.concatenate(parts.normals),
-        uvs=np.concatenate(parts.uvs), faces=np.concatenate(parts.faces),
-        material=np.concatenate(parts.material), obj=np.concatenate(parts.obj),
-        obj_tint=np.stack(tints), obj_shift=np.stack(shifts), terrain=terrain, extent=extent,
-        counts={"trunks": n_trunks, "crowns": n_crowns, "bushes": count_bush, "rocks": count_rock,
-                "logs": count_log, "triangles": int(sum(len(f) for f in parts.faces))},
-        ground_z=Z, ground_step=ground_step)
+    return count_log
