@@ -10,11 +10,14 @@ names the file and the problem. Readers never write anything.
 from __future__ import annotations
 
 import abc
+import heapq
 import logging
 import os
 import re
 import sqlite3
 import struct
+from collections import defaultdict
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -274,134 +277,162 @@ def _why(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}" if text else f"malformed record, {type(err).__name__}"
 
 
+class _TolerantReader1Mixin:
+    """What `TolerantReader1` changes in rosbags' ROS1 `Reader` (see `_tolerant_reader1_class`)."""
+
+    skip = False
+
+    def _bad(self, pos: int, err: BaseException) -> None:
+        """Chunk `pos` cannot be read: raise `CorruptChunk`, or with `skip` record it (once)."""
+        if not self.skip:
+            raise CorruptChunk(pos, _why(err)) from None
+        if pos not in self.damaged:
+            self.damaged[pos] = _why(err)
+            log.warning("%s: skipping corrupt chunk at byte %d (%s)", self.path, pos, _why(err))
+
+    def open(self) -> None:  # as rosbags' Reader.open, with the per-chunk part guarded
+        self.damaged: dict[int, str] = {}
+        self.lost: dict[int, int] = defaultdict(int)
+        infos_ok = False
+        try:
+            self._read_bag_index()
+            infos_ok = True
+            self._read_chunk_indexes()
+        except CorruptChunk:
+            self._close_quietly()
+            raise
+        except Exception as e:
+            self._close_quietly()
+            where = "bag index (connections and chunk infos at the end of the file)" if not infos_ok else "bag"
+            from rosbags.rosbag1 import ReaderError
+
+            raise ReaderError(f"{where} is damaged: {_why(e)}") from None
+
+    def _read_bag_index(self) -> None:
+        """Open the file, check its magic and bag header, read the connections and chunk infos."""
+        from rosbags.rosbag1.reader import Header, RecordType
+
+        self.bio = self.path.open("rb")
+        magic = self.bio.readline().decode(errors="replace")
+        if not re.match(r"#ROSBAG V2.0\n", magic):
+            from rosbags.rosbag1 import ReaderError
+
+            raise ReaderError("not a ROS1 bag v2.0 (file magic is invalid)")
+        header = Header.read(self.bio, RecordType.BAGHEADER)
+        index_pos = header.get_uint64("index_pos")
+        conn_count = header.get_uint32("conn_count")
+        chunk_count = header.get_uint32("chunk_count")
+        if index_pos == 0:
+            from rosbags.rosbag1 import ReaderError
+
+            raise ReaderError("Bag is not indexed, reindex before reading.")
+        self.bio.seek(index_pos)
+        self.connections = [self.read_connection() for _ in range(conn_count)]
+        self.chunk_infos = [self.read_chunk_info() for _ in range(chunk_count)]
+
+    def _read_chunk_indexes(self) -> None:
+        """Read every chunk's header and index (`_bad` for those that fail); set `indexes` and the
+        connections' message counts from the chunks that were read."""
+        from rosbags.interfaces import Connection
+
+        self.chunks = {}
+        indexes: dict[int, list] = defaultdict(list)
+        for info in self.chunk_infos:
+            part = self._read_chunk_index(info)
+            if part is None:
+                continue
+            for cid, entries in part.items():
+                indexes[cid] += entries
+        self.indexes = {x.id: sorted(indexes[x.id]) for x in self.connections}
+        self.connections = [Connection(*x[0:5], len(self.indexes[x.id]), *x[6:]) for x in self.connections]
+
+    def _read_chunk_index(self, info) -> dict[int, list] | None:
+        """The index entries ({connection id: entries}) of the chunk `info` describes, checked
+        against its message counts; None when it is corrupt (`_bad`, its messages counted `lost`)."""
+        part: dict[int, list] = defaultdict(list)
+        try:
+            self.bio.seek(info.pos)
+            self.chunks[info.pos] = self.read_chunk()
+            for _ in range(len(info.connection_counts)):
+                self.read_index_data(info.pos, part)
+            for cid, n in info.connection_counts.items():
+                if len(part.get(cid, ())) != n:
+                    raise ValueError(f"index lists {len(part.get(cid, ()))} messages of "
+                                     f"connection {cid}, chunk info {n}")
+        except Exception as e:  # noqa: BLE001 - any parse failure is a corrupt chunk
+            self.chunks.pop(info.pos, None)
+            self._bad(info.pos, e)
+            for cid, n in info.connection_counts.items():
+                self.lost[cid] += n
+            return None
+        return part
+
+    def _close_quietly(self) -> None:
+        bio, self.bio = self.bio, None
+        if bio is not None:
+            bio.close()
+
+    def messages(self, connections=(), start=None, stop=None):
+        """As rosbags' `Reader.messages`; a message that cannot be read makes its chunk `_bad`
+        (with `skip`, the rest of that chunk is skipped)."""
+        assert self.bio
+        if not connections:
+            connections = self.connections
+        connmap = {x.id: x for x in self.connections}
+        indexes = [self.indexes[x.id] for x in connections]
+        bad: set[int] = set(self.damaged)
+        for entry in heapq.merge(*indexes):
+            if start is not None and entry.time < start:
+                continue
+            if stop is not None and entry.time >= stop:
+                return
+            if entry.chunk_pos in bad:
+                continue
+            try:
+                connection, data = self._read_message(entry, connmap)
+            except Exception as e:  # noqa: BLE001
+                self._bad(entry.chunk_pos, e)
+                bad.add(entry.chunk_pos)
+                continue
+            yield connection, entry.time, data
+
+    def _read_message(self, entry, connmap: dict):
+        """(connection, serialised message) of index `entry`, checked against the entry."""
+        from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
+
+        if self.current_chunk[0] != entry.chunk_pos:
+            self.current_chunk[1].close()
+            self.current_chunk = (-1, BytesIO())
+            ch = self.chunks[entry.chunk_pos]
+            self.bio.seek(ch.datapos)
+            raw = read_bytes(self.bio, ch.datasize)
+            self.current_chunk = (entry.chunk_pos, BytesIO(ch.decompressor(raw)))
+        chunk = self.current_chunk[1]
+        chunk.seek(entry.offset)
+        while True:
+            header = Header.read(chunk)
+            have = header.get_uint8("op")
+            if have != RecordType.CONNECTION:
+                break
+            chunk.seek(read_uint32(chunk), 1)
+        if have != RecordType.MSGDATA:
+            raise ValueError(f"expected a message record at offset {entry.offset}, found op {have}")
+        data = read_bytes(chunk, read_uint32(chunk))
+        connection = connmap[header.get_uint32("conn")]
+        t = header.get_time("time")
+        if t != entry.time or connection.id not in connmap:
+            raise ValueError(f"message at offset {entry.offset} does not match the index")
+        return connection, data
+
+
 def _tolerant_reader1_class():
     """A rosbags ROS1 reader that checks each chunk separately: an unreadable chunk (record
     header, index or data) raises `CorruptChunk` naming its byte offset, or, with `skip`, is
     recorded in `damaged` ({offset: reason}) with `lost` ({connection id: messages}) and skipped."""
-    from collections import defaultdict
-    from io import BytesIO
-    import heapq
-
-    from rosbags.interfaces import Connection
     from rosbags.rosbag1 import Reader
-    from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
 
-    class TolerantReader1(Reader):
-        skip = False
-
-        def _bad(self, pos: int, err: BaseException) -> None:
-            if not self.skip:
-                raise CorruptChunk(pos, _why(err)) from None
-            if pos not in self.damaged:
-                self.damaged[pos] = _why(err)
-                log.warning("%s: skipping corrupt chunk at byte %d (%s)", self.path, pos, _why(err))
-
-        def open(self) -> None:  # as rosbags' Reader.open, with the per-chunk part guarded
-            self.damaged: dict[int, str] = {}
-            self.lost: dict[int, int] = defaultdict(int)
-            infos_ok = False
-            real_read_index = self.read_index_data
-            try:
-                import re
-
-                self.bio = self.path.open("rb")
-                magic = self.bio.readline().decode(errors="replace")
-                if not re.match(r"#ROSBAG V2.0\n", magic):
-                    from rosbags.rosbag1 import ReaderError
-
-                    raise ReaderError("not a ROS1 bag v2.0 (file magic is invalid)")
-                header = Header.read(self.bio, RecordType.BAGHEADER)
-                index_pos = header.get_uint64("index_pos")
-                conn_count = header.get_uint32("conn_count")
-                chunk_count = header.get_uint32("chunk_count")
-                if index_pos == 0:
-                    from rosbags.rosbag1 import ReaderError
-
-                    raise ReaderError("Bag is not indexed, reindex before reading.")
-                self.bio.seek(index_pos)
-                self.connections = [self.read_connection() for _ in range(conn_count)]
-                self.chunk_infos = [self.read_chunk_info() for _ in range(chunk_count)]
-                infos_ok = True
-                self.chunks = {}
-                indexes: dict[int, list] = defaultdict(list)
-                for info in self.chunk_infos:
-                    part: dict[int, list] = defaultdict(list)
-                    try:
-                        self.bio.seek(info.pos)
-                        self.chunks[info.pos] = self.read_chunk()
-                        for _ in range(len(info.connection_counts)):
-                            real_read_index(info.pos, part)
-                        for cid, n in info.connection_counts.items():
-                            if len(part.get(cid, ())) != n:
-                                raise ValueError(f"index lists {len(part.get(cid, ()))} messages of "
-                                                 f"connection {cid}, chunk info {n}")
-                    except Exception as e:  # noqa: BLE001 - any parse failure is a corrupt chunk
-                        self.chunks.pop(info.pos, None)
-                        self._bad(info.pos, e)
-                        for cid, n in info.connection_counts.items():
-                            self.lost[cid] += n
-                        continue
-                    for cid, entries in part.items():
-                        indexes[cid] += entries
-                self.indexes = {x.id: sorted(indexes[x.id]) for x in self.connections}
-                self.connections = [Connection(*x[0:5], len(self.indexes[x.id]), *x[6:]) for x in self.connections]
-            except CorruptChunk:
-                self._close_quietly()
-                raise
-            except Exception as e:
-                self._close_quietly()
-                where = "bag index (connections and chunk infos at the end of the file)" if not infos_ok else "bag"
-                from rosbags.rosbag1 import ReaderError
-
-                raise ReaderError(f"{where} is damaged: {_why(e)}") from None
-
-        def _close_quietly(self) -> None:
-            bio, self.bio = self.bio, None
-            if bio is not None:
-                bio.close()
-
-        def messages(self, connections=(), start=None, stop=None):
-            assert self.bio
-            if not connections:
-                connections = self.connections
-            connmap = {x.id: x for x in self.connections}
-            indexes = [self.indexes[x.id] for x in connections]
-            bad: set[int] = set(self.damaged)
-            for entry in heapq.merge(*indexes):
-                if start is not None and entry.time < start:
-                    continue
-                if stop is not None and entry.time >= stop:
-                    return
-                if entry.chunk_pos in bad:
-                    continue
-                try:
-                    if self.current_chunk[0] != entry.chunk_pos:
-                        self.current_chunk[1].close()
-                        self.current_chunk = (-1, BytesIO())
-                        ch = self.chunks[entry.chunk_pos]
-                        self.bio.seek(ch.datapos)
-                        raw = read_bytes(self.bio, ch.datasize)
-                        self.current_chunk = (entry.chunk_pos, BytesIO(ch.decompressor(raw)))
-                    chunk = self.current_chunk[1]
-                    chunk.seek(entry.offset)
-                    while True:
-                        header = Header.read(chunk)
-                        have = header.get_uint8("op")
-                        if have != RecordType.CONNECTION:
-                            break
-                        chunk.seek(read_uint32(chunk), 1)
-                    if have != RecordType.MSGDATA:
-                        raise ValueError(f"expected a message record at offset {entry.offset}, found op {have}")
-                    data = read_bytes(chunk, read_uint32(chunk))
-                    connection = connmap[header.get_uint32("conn")]
-                    t = header.get_time("time")
-                    if t != entry.time or connection.id not in connmap:
-                        raise ValueError(f"message at offset {entry.offset} does not match the index")
-                except Exception as e:  # noqa: BLE001
-                    self._bad(entry.chunk_pos, e)
-                    bad.add(entry.chunk_pos)
-                    continue
-                yield connection, entry.time, data
+    class TolerantReader1(_TolerantReader1Mixin, Reader):
+        pass
 
     return TolerantReader1
 
