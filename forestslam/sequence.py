@@ -495,6 +495,16 @@ def pair_by_stamp(left_ns: np.ndarray, right_ns: np.ndarray, tol_ns: int) -> tup
     return np.asarray(pl, np.int64), np.asarray(pr, np.int64)
 
 
+def _sorted_unique_stamps(stamps: list[tuple[int, int]]) -> tuple[np.ndarray, int]:
+    """(N,2) (header ns, log ns) rows sorted by header stamp, repeated header stamps dropped
+    (the first kept), and how many were dropped."""
+    a = np.asarray(stamps, np.int64).reshape(-1, 2)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    keep = np.ones(len(a), bool)
+    keep[1:] = a[1:, 0] != a[:-1, 0]
+    return a[keep], int((~keep).sum())
+
+
 class BagSequence(Sequence):
     """A ROS1 `.bag` file or a ROS2 bag directory, read through `rosbags.highlevel.AnyReader`.
 
@@ -592,6 +602,20 @@ class BagSequence(Sequence):
                     len(damaged), ", ".join(str(k) for k in sorted(damaged)), frames_lost)
 
     def _index_open(self, reader) -> None:
+        """Read the open bag once: topics, image stamps, the first pair's format and the ground
+        truth; pair the images by stamp and select the frames."""
+        self._note_topics(reader)
+        lconns, rconns, gconns = self._stream_connections(reader)
+        stamps, first, gt_t, gt_T = self._read_stamps(reader, lconns, rconns, gconns)
+        self._check_first_pair(stamps, first)
+        n_pairs = self._pair_and_select(stamps)
+        self._finish_metadata(n_pairs)
+        self._set_bag_ground_truth(gt_t, gt_T)
+        log.info("%s: %d stereo pairs, %d selected, %dx%d, %s ground truth", self.path, n_pairs, len(self),
+                 self.image_size[0], self.image_size[1], "with" if self.ground_truth_body is not None else "no")
+
+    def _note_topics(self, reader) -> None:
+        """The bag's topics into `metadata`; SequenceError for an empty bag or left topic == right topic."""
         cfg = self.cfg
         topics = {}
         for c in reader.connections:
@@ -604,6 +628,10 @@ class BagSequence(Sequence):
             raise SequenceError(f"{self.path}: left and right topics are the same ({cfg.left_topic}); set "
                                 f"dataset.left_topic and dataset.right_topic to the two cameras' topics "
                                 f"(the bag has: {self._topic_listing(reader)})")
+
+    def _stream_connections(self, reader) -> tuple[list, list, list]:
+        """The left, right and ground-truth connections (the last may be empty)."""
+        cfg = self.cfg
         lconns = self._conns(reader, cfg.left_topic, "left", True)
         rconns = self._conns(reader, cfg.right_topic, "right", True)
         gconns = self._conns(reader, cfg.gt_topic, "gt", False) if cfg.gt_topic else []
@@ -611,6 +639,11 @@ class BagSequence(Sequence):
             log.warning("%s: ground-truth topic %s is not in the bag; no ground truth", self.path, cfg.gt_topic)
         self.metadata.update(left_topic=cfg.left_topic, right_topic=cfg.right_topic,
                              gt_topic=cfg.gt_topic if gconns else None)
+        return lconns, rconns, gconns
+
+    def _read_stamps(self, reader, lconns: list, rconns: list, gconns: list):
+        """One pass over the messages: (header ns, log ns) of every left and right image, the first
+        image of each side deserialised, and the ground-truth stamps (ns) and poses."""
         lids = {c.id for c in lconns}
         gids = {c.id for c in gconns}
         is2 = self.format == "ros2"
@@ -641,27 +674,20 @@ class BagSequence(Sequence):
                 else:
                     ns = _raw_header_stamp_ns(raw, is2)
                 stamps[side].append((ns, int(t_log)))
+        return stamps, first, gt_t, gt_T
 
+    def _check_first_pair(self, stamps: dict[str, list], first: dict[str, Any]) -> None:
+        """Image counts, encodings and size from the first image of each side; SequenceError when
+        a side has no images, an encoding is unsupported or the sizes differ (or from the calibration)."""
+        cfg = self.cfg
         self.metadata["n_left"] = len(stamps["left"])
         self.metadata["n_right"] = len(stamps["right"])
         if not stamps["left"] or not stamps["right"]:
             raise SequenceError(f"{self.path}: no stereo pairs: {len(stamps['left'])} images on {cfg.left_topic}, "
                                 f"{len(stamps['right'])} on {cfg.right_topic}")
         # image format of the first pair (later images are checked as they are decoded)
-        sizes = {}
-        for side, topic in (("left", cfg.left_topic), ("right", cfg.right_topic)):
-            m = first[side]
-            if hasattr(m, "encoding"):
-                try:
-                    check_encoding(str(m.encoding), f"{self.path} topic {topic}")
-                except BagError as e:
-                    raise SequenceError(str(e)) from None
-                sizes[side] = (int(m.width), int(m.height))
-                self.metadata[f"{side}_encoding"] = str(m.encoding)
-            else:
-                img = decode_image(m, f"{self.path} topic {topic}")
-                sizes[side] = (img.shape[1], img.shape[0])
-                self.metadata[f"{side}_encoding"] = f"compressed/{m.format}"
+        sizes = {side: self._first_image_size(side, topic, first[side])
+                 for side, topic in (("left", cfg.left_topic), ("right", cfg.right_topic))}
         if sizes["left"] != sizes["right"]:
             raise SequenceError(f"{self.path}: left images ({cfg.left_topic}) are {sizes['left'][0]}x"
                                 f"{sizes['left'][1]} but right images ({cfg.right_topic}) are "
@@ -670,15 +696,29 @@ class BagSequence(Sequence):
         self.metadata["image_size"] = list(self.image_size)
         self._check_calibration_size(self.image_size, f"{self.path} topic {cfg.left_topic}")
 
-        # pair by header stamp
+    def _first_image_size(self, side: str, topic: str, m) -> tuple[int, int]:
+        """(width, height) of image message `m`, its encoding checked and noted in `metadata`."""
+        if hasattr(m, "encoding"):
+            try:
+                check_encoding(str(m.encoding), f"{self.path} topic {topic}")
+            except BagError as e:
+                raise SequenceError(str(e)) from None
+            size = (int(m.width), int(m.height))
+            self.metadata[f"{side}_encoding"] = str(m.encoding)
+        else:
+            img = decode_image(m, f"{self.path} topic {topic}")
+            size = (img.shape[1], img.shape[0])
+            self.metadata[f"{side}_encoding"] = f"compressed/{m.format}"
+        return size
+
+    def _pair_and_select(self, stamps: dict[str, list]) -> int:
+        """Pair the images by header stamp (duplicates dropped), count what did not pair in `stats`,
+        select the frames and set their stamps; returns the number of pairs."""
+        cfg = self.cfg
         arrs, dups = {}, 0
         for side in ("left", "right"):
-            a = np.asarray(stamps[side], np.int64).reshape(-1, 2)
-            a = a[np.argsort(a[:, 0], kind="stable")]
-            keep = np.ones(len(a), bool)
-            keep[1:] = a[1:, 0] != a[:-1, 0]
-            dups += int((~keep).sum())
-            arrs[side] = a[keep]
+            arrs[side], n_dup = _sorted_unique_stamps(stamps[side])
+            dups += n_dup
         tol_ns = int(round(cfg.pair_tolerance_s * 1e9))
         il, ir = pair_by_stamp(arrs["left"][:, 0], arrs["right"][:, 0], tol_ns)
         n_pairs = len(il)
@@ -699,7 +739,10 @@ class BagSequence(Sequence):
         self._log_range = (int(min(L[:, 1].min(), R[:, 1].min())), int(max(L[:, 1].max(), R[:, 1].max())))
         sec, nsec = np.divmod(self._left_ns, 1_000_000_000)
         self.stamps = sec.astype(np.float64) + nsec.astype(np.float64) * 1e-9  # as header_stamp_s
-        self._finish_metadata(n_pairs)
+        return n_pairs
+
+    def _set_bag_ground_truth(self, gt_t: list[int], gt_T: list[np.ndarray]) -> None:
+        """The ground truth from the bag's pose messages (stamps in ns), interpolated at the frames."""
         gt, query = None, None
         if gt_t:
             t_ns = np.asarray(gt_t, np.int64)
@@ -708,8 +751,6 @@ class BagSequence(Sequence):
             query = (self._left_ns - origin).astype(np.float64) * 1e-9
             self.metadata["gt_messages"] = len(gt_t)
         self._set_ground_truth(gt, is_body=True, query=query)
-        log.info("%s: %d stereo pairs, %d selected, %dx%d, %s ground truth", self.path, n_pairs, len(self),
-                 self.image_size[0], self.image_size[1], "with" if self.ground_truth_body is not None else "no")
 
     # --- reading ---------------------------------------------------------------------------------
     def _iter_frames(self) -> Iterator[StereoFrame]:
