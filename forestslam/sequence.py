@@ -10,11 +10,14 @@ names the file and the problem. Readers never write anything.
 from __future__ import annotations
 
 import abc
+import heapq
 import logging
 import os
 import re
 import sqlite3
 import struct
+from collections import defaultdict
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -274,134 +277,162 @@ def _why(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}" if text else f"malformed record, {type(err).__name__}"
 
 
+class _TolerantReader1Mixin:
+    """What `TolerantReader1` changes in rosbags' ROS1 `Reader` (see `_tolerant_reader1_class`)."""
+
+    skip = False
+
+    def _bad(self, pos: int, err: BaseException) -> None:
+        """Chunk `pos` cannot be read: raise `CorruptChunk`, or with `skip` record it (once)."""
+        if not self.skip:
+            raise CorruptChunk(pos, _why(err)) from None
+        if pos not in self.damaged:
+            self.damaged[pos] = _why(err)
+            log.warning("%s: skipping corrupt chunk at byte %d (%s)", self.path, pos, _why(err))
+
+    def open(self) -> None:  # as rosbags' Reader.open, with the per-chunk part guarded
+        self.damaged: dict[int, str] = {}
+        self.lost: dict[int, int] = defaultdict(int)
+        infos_ok = False
+        try:
+            self._read_bag_index()
+            infos_ok = True
+            self._read_chunk_indexes()
+        except CorruptChunk:
+            self._close_quietly()
+            raise
+        except Exception as e:
+            self._close_quietly()
+            where = "bag index (connections and chunk infos at the end of the file)" if not infos_ok else "bag"
+            from rosbags.rosbag1 import ReaderError
+
+            raise ReaderError(f"{where} is damaged: {_why(e)}") from None
+
+    def _read_bag_index(self) -> None:
+        """Open the file, check its magic and bag header, read the connections and chunk infos."""
+        from rosbags.rosbag1.reader import Header, RecordType
+
+        self.bio = self.path.open("rb")
+        magic = self.bio.readline().decode(errors="replace")
+        if not re.match(r"#ROSBAG V2.0\n", magic):
+            from rosbags.rosbag1 import ReaderError
+
+            raise ReaderError("not a ROS1 bag v2.0 (file magic is invalid)")
+        header = Header.read(self.bio, RecordType.BAGHEADER)
+        index_pos = header.get_uint64("index_pos")
+        conn_count = header.get_uint32("conn_count")
+        chunk_count = header.get_uint32("chunk_count")
+        if index_pos == 0:
+            from rosbags.rosbag1 import ReaderError
+
+            raise ReaderError("Bag is not indexed, reindex before reading.")
+        self.bio.seek(index_pos)
+        self.connections = [self.read_connection() for _ in range(conn_count)]
+        self.chunk_infos = [self.read_chunk_info() for _ in range(chunk_count)]
+
+    def _read_chunk_indexes(self) -> None:
+        """Read every chunk's header and index (`_bad` for those that fail); set `indexes` and the
+        connections' message counts from the chunks that were read."""
+        from rosbags.interfaces import Connection
+
+        self.chunks = {}
+        indexes: dict[int, list] = defaultdict(list)
+        for info in self.chunk_infos:
+            part = self._read_chunk_index(info)
+            if part is None:
+                continue
+            for cid, entries in part.items():
+                indexes[cid] += entries
+        self.indexes = {x.id: sorted(indexes[x.id]) for x in self.connections}
+        self.connections = [Connection(*x[0:5], len(self.indexes[x.id]), *x[6:]) for x in self.connections]
+
+    def _read_chunk_index(self, info) -> dict[int, list] | None:
+        """The index entries ({connection id: entries}) of the chunk `info` describes, checked
+        against its message counts; None when it is corrupt (`_bad`, its messages counted `lost`)."""
+        part: dict[int, list] = defaultdict(list)
+        try:
+            self.bio.seek(info.pos)
+            self.chunks[info.pos] = self.read_chunk()
+            for _ in range(len(info.connection_counts)):
+                self.read_index_data(info.pos, part)
+            for cid, n in info.connection_counts.items():
+                if len(part.get(cid, ())) != n:
+                    raise ValueError(f"index lists {len(part.get(cid, ()))} messages of "
+                                     f"connection {cid}, chunk info {n}")
+        except Exception as e:  # noqa: BLE001 - any parse failure is a corrupt chunk
+            self.chunks.pop(info.pos, None)
+            self._bad(info.pos, e)
+            for cid, n in info.connection_counts.items():
+                self.lost[cid] += n
+            return None
+        return part
+
+    def _close_quietly(self) -> None:
+        bio, self.bio = self.bio, None
+        if bio is not None:
+            bio.close()
+
+    def messages(self, connections=(), start=None, stop=None):
+        """As rosbags' `Reader.messages`; a message that cannot be read makes its chunk `_bad`
+        (with `skip`, the rest of that chunk is skipped)."""
+        assert self.bio
+        if not connections:
+            connections = self.connections
+        connmap = {x.id: x for x in self.connections}
+        indexes = [self.indexes[x.id] for x in connections]
+        bad: set[int] = set(self.damaged)
+        for entry in heapq.merge(*indexes):
+            if start is not None and entry.time < start:
+                continue
+            if stop is not None and entry.time >= stop:
+                return
+            if entry.chunk_pos in bad:
+                continue
+            try:
+                connection, data = self._read_message(entry, connmap)
+            except Exception as e:  # noqa: BLE001
+                self._bad(entry.chunk_pos, e)
+                bad.add(entry.chunk_pos)
+                continue
+            yield connection, entry.time, data
+
+    def _read_message(self, entry, connmap: dict):
+        """(connection, serialised message) of index `entry`, checked against the entry."""
+        from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
+
+        if self.current_chunk[0] != entry.chunk_pos:
+            self.current_chunk[1].close()
+            self.current_chunk = (-1, BytesIO())
+            ch = self.chunks[entry.chunk_pos]
+            self.bio.seek(ch.datapos)
+            raw = read_bytes(self.bio, ch.datasize)
+            self.current_chunk = (entry.chunk_pos, BytesIO(ch.decompressor(raw)))
+        chunk = self.current_chunk[1]
+        chunk.seek(entry.offset)
+        while True:
+            header = Header.read(chunk)
+            have = header.get_uint8("op")
+            if have != RecordType.CONNECTION:
+                break
+            chunk.seek(read_uint32(chunk), 1)
+        if have != RecordType.MSGDATA:
+            raise ValueError(f"expected a message record at offset {entry.offset}, found op {have}")
+        data = read_bytes(chunk, read_uint32(chunk))
+        connection = connmap[header.get_uint32("conn")]
+        t = header.get_time("time")
+        if t != entry.time or connection.id not in connmap:
+            raise ValueError(f"message at offset {entry.offset} does not match the index")
+        return connection, data
+
+
 def _tolerant_reader1_class():
     """A rosbags ROS1 reader that checks each chunk separately: an unreadable chunk (record
     header, index or data) raises `CorruptChunk` naming its byte offset, or, with `skip`, is
     recorded in `damaged` ({offset: reason}) with `lost` ({connection id: messages}) and skipped."""
-    from collections import defaultdict
-    from io import BytesIO
-    import heapq
-
-    from rosbags.interfaces import Connection
     from rosbags.rosbag1 import Reader
-    from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
 
-    class TolerantReader1(Reader):
-        skip = False
-
-        def _bad(self, pos: int, err: BaseException) -> None:
-            if not self.skip:
-                raise CorruptChunk(pos, _why(err)) from None
-            if pos not in self.damaged:
-                self.damaged[pos] = _why(err)
-                log.warning("%s: skipping corrupt chunk at byte %d (%s)", self.path, pos, _why(err))
-
-        def open(self) -> None:  # as rosbags' Reader.open, with the per-chunk part guarded
-            self.damaged: dict[int, str] = {}
-            self.lost: dict[int, int] = defaultdict(int)
-            infos_ok = False
-            real_read_index = self.read_index_data
-            try:
-                import re
-
-                self.bio = self.path.open("rb")
-                magic = self.bio.readline().decode(errors="replace")
-                if not re.match(r"#ROSBAG V2.0\n", magic):
-                    from rosbags.rosbag1 import ReaderError
-
-                    raise ReaderError("not a ROS1 bag v2.0 (file magic is invalid)")
-                header = Header.read(self.bio, RecordType.BAGHEADER)
-                index_pos = header.get_uint64("index_pos")
-                conn_count = header.get_uint32("conn_count")
-                chunk_count = header.get_uint32("chunk_count")
-                if index_pos == 0:
-                    from rosbags.rosbag1 import ReaderError
-
-                    raise ReaderError("Bag is not indexed, reindex before reading.")
-                self.bio.seek(index_pos)
-                self.connections = [self.read_connection() for _ in range(conn_count)]
-                self.chunk_infos = [self.read_chunk_info() for _ in range(chunk_count)]
-                infos_ok = True
-                self.chunks = {}
-                indexes: dict[int, list] = defaultdict(list)
-                for info in self.chunk_infos:
-                    part: dict[int, list] = defaultdict(list)
-                    try:
-                        self.bio.seek(info.pos)
-                        self.chunks[info.pos] = self.read_chunk()
-                        for _ in range(len(info.connection_counts)):
-                            real_read_index(info.pos, part)
-                        for cid, n in info.connection_counts.items():
-                            if len(part.get(cid, ())) != n:
-                                raise ValueError(f"index lists {len(part.get(cid, ()))} messages of "
-                                                 f"connection {cid}, chunk info {n}")
-                    except Exception as e:  # noqa: BLE001 - any parse failure is a corrupt chunk
-                        self.chunks.pop(info.pos, None)
-                        self._bad(info.pos, e)
-                        for cid, n in info.connection_counts.items():
-                            self.lost[cid] += n
-                        continue
-                    for cid, entries in part.items():
-                        indexes[cid] += entries
-                self.indexes = {x.id: sorted(indexes[x.id]) for x in self.connections}
-                self.connections = [Connection(*x[0:5], len(self.indexes[x.id]), *x[6:]) for x in self.connections]
-            except CorruptChunk:
-                self._close_quietly()
-                raise
-            except Exception as e:
-                self._close_quietly()
-                where = "bag index (connections and chunk infos at the end of the file)" if not infos_ok else "bag"
-                from rosbags.rosbag1 import ReaderError
-
-                raise ReaderError(f"{where} is damaged: {_why(e)}") from None
-
-        def _close_quietly(self) -> None:
-            bio, self.bio = self.bio, None
-            if bio is not None:
-                bio.close()
-
-        def messages(self, connections=(), start=None, stop=None):
-            assert self.bio
-            if not connections:
-                connections = self.connections
-            connmap = {x.id: x for x in self.connections}
-            indexes = [self.indexes[x.id] for x in connections]
-            bad: set[int] = set(self.damaged)
-            for entry in heapq.merge(*indexes):
-                if start is not None and entry.time < start:
-                    continue
-                if stop is not None and entry.time >= stop:
-                    return
-                if entry.chunk_pos in bad:
-                    continue
-                try:
-                    if self.current_chunk[0] != entry.chunk_pos:
-                        self.current_chunk[1].close()
-                        self.current_chunk = (-1, BytesIO())
-                        ch = self.chunks[entry.chunk_pos]
-                        self.bio.seek(ch.datapos)
-                        raw = read_bytes(self.bio, ch.datasize)
-                        self.current_chunk = (entry.chunk_pos, BytesIO(ch.decompressor(raw)))
-                    chunk = self.current_chunk[1]
-                    chunk.seek(entry.offset)
-                    while True:
-                        header = Header.read(chunk)
-                        have = header.get_uint8("op")
-                        if have != RecordType.CONNECTION:
-                            break
-                        chunk.seek(read_uint32(chunk), 1)
-                    if have != RecordType.MSGDATA:
-                        raise ValueError(f"expected a message record at offset {entry.offset}, found op {have}")
-                    data = read_bytes(chunk, read_uint32(chunk))
-                    connection = connmap[header.get_uint32("conn")]
-                    t = header.get_time("time")
-                    if t != entry.time or connection.id not in connmap:
-                        raise ValueError(f"message at offset {entry.offset} does not match the index")
-                except Exception as e:  # noqa: BLE001
-                    self._bad(entry.chunk_pos, e)
-                    bad.add(entry.chunk_pos)
-                    continue
-                yield connection, entry.time, data
+    class TolerantReader1(_TolerantReader1Mixin, Reader):
+        pass
 
     return TolerantReader1
 
@@ -462,6 +493,16 @@ def pair_by_stamp(left_ns: np.ndarray, right_ns: np.ndarray, tol_ns: int) -> tup
         pr.append(best)
         j = best + 1
     return np.asarray(pl, np.int64), np.asarray(pr, np.int64)
+
+
+def _sorted_unique_stamps(stamps: list[tuple[int, int]]) -> tuple[np.ndarray, int]:
+    """(N,2) (header ns, log ns) rows sorted by header stamp, repeated header stamps dropped
+    (the first kept), and how many were dropped."""
+    a = np.asarray(stamps, np.int64).reshape(-1, 2)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    keep = np.ones(len(a), bool)
+    keep[1:] = a[1:, 0] != a[:-1, 0]
+    return a[keep], int((~keep).sum())
 
 
 class BagSequence(Sequence):
@@ -561,6 +602,20 @@ class BagSequence(Sequence):
                     len(damaged), ", ".join(str(k) for k in sorted(damaged)), frames_lost)
 
     def _index_open(self, reader) -> None:
+        """Read the open bag once: topics, image stamps, the first pair's format and the ground
+        truth; pair the images by stamp and select the frames."""
+        self._note_topics(reader)
+        lconns, rconns, gconns = self._stream_connections(reader)
+        stamps, first, gt_t, gt_T = self._read_stamps(reader, lconns, rconns, gconns)
+        self._check_first_pair(stamps, first)
+        n_pairs = self._pair_and_select(stamps)
+        self._finish_metadata(n_pairs)
+        self._set_bag_ground_truth(gt_t, gt_T)
+        log.info("%s: %d stereo pairs, %d selected, %dx%d, %s ground truth", self.path, n_pairs, len(self),
+                 self.image_size[0], self.image_size[1], "with" if self.ground_truth_body is not None else "no")
+
+    def _note_topics(self, reader) -> None:
+        """The bag's topics into `metadata`; SequenceError for an empty bag or left topic == right topic."""
         cfg = self.cfg
         topics = {}
         for c in reader.connections:
@@ -573,6 +628,10 @@ class BagSequence(Sequence):
             raise SequenceError(f"{self.path}: left and right topics are the same ({cfg.left_topic}); set "
                                 f"dataset.left_topic and dataset.right_topic to the two cameras' topics "
                                 f"(the bag has: {self._topic_listing(reader)})")
+
+    def _stream_connections(self, reader) -> tuple[list, list, list]:
+        """The left, right and ground-truth connections (the last may be empty)."""
+        cfg = self.cfg
         lconns = self._conns(reader, cfg.left_topic, "left", True)
         rconns = self._conns(reader, cfg.right_topic, "right", True)
         gconns = self._conns(reader, cfg.gt_topic, "gt", False) if cfg.gt_topic else []
@@ -580,6 +639,11 @@ class BagSequence(Sequence):
             log.warning("%s: ground-truth topic %s is not in the bag; no ground truth", self.path, cfg.gt_topic)
         self.metadata.update(left_topic=cfg.left_topic, right_topic=cfg.right_topic,
                              gt_topic=cfg.gt_topic if gconns else None)
+        return lconns, rconns, gconns
+
+    def _read_stamps(self, reader, lconns: list, rconns: list, gconns: list):
+        """One pass over the messages: (header ns, log ns) of every left and right image, the first
+        image of each side deserialised, and the ground-truth stamps (ns) and poses."""
         lids = {c.id for c in lconns}
         gids = {c.id for c in gconns}
         is2 = self.format == "ros2"
@@ -610,27 +674,20 @@ class BagSequence(Sequence):
                 else:
                     ns = _raw_header_stamp_ns(raw, is2)
                 stamps[side].append((ns, int(t_log)))
+        return stamps, first, gt_t, gt_T
 
+    def _check_first_pair(self, stamps: dict[str, list], first: dict[str, Any]) -> None:
+        """Image counts, encodings and size from the first image of each side; SequenceError when
+        a side has no images, an encoding is unsupported or the sizes differ (or from the calibration)."""
+        cfg = self.cfg
         self.metadata["n_left"] = len(stamps["left"])
         self.metadata["n_right"] = len(stamps["right"])
         if not stamps["left"] or not stamps["right"]:
             raise SequenceError(f"{self.path}: no stereo pairs: {len(stamps['left'])} images on {cfg.left_topic}, "
                                 f"{len(stamps['right'])} on {cfg.right_topic}")
         # image format of the first pair (later images are checked as they are decoded)
-        sizes = {}
-        for side, topic in (("left", cfg.left_topic), ("right", cfg.right_topic)):
-            m = first[side]
-            if hasattr(m, "encoding"):
-                try:
-                    check_encoding(str(m.encoding), f"{self.path} topic {topic}")
-                except BagError as e:
-                    raise SequenceError(str(e)) from None
-                sizes[side] = (int(m.width), int(m.height))
-                self.metadata[f"{side}_encoding"] = str(m.encoding)
-            else:
-                img = decode_image(m, f"{self.path} topic {topic}")
-                sizes[side] = (img.shape[1], img.shape[0])
-                self.metadata[f"{side}_encoding"] = f"compressed/{m.format}"
+        sizes = {side: self._first_image_size(side, topic, first[side])
+                 for side, topic in (("left", cfg.left_topic), ("right", cfg.right_topic))}
         if sizes["left"] != sizes["right"]:
             raise SequenceError(f"{self.path}: left images ({cfg.left_topic}) are {sizes['left'][0]}x"
                                 f"{sizes['left'][1]} but right images ({cfg.right_topic}) are "
@@ -639,15 +696,29 @@ class BagSequence(Sequence):
         self.metadata["image_size"] = list(self.image_size)
         self._check_calibration_size(self.image_size, f"{self.path} topic {cfg.left_topic}")
 
-        # pair by header stamp
+    def _first_image_size(self, side: str, topic: str, m) -> tuple[int, int]:
+        """(width, height) of image message `m`, its encoding checked and noted in `metadata`."""
+        if hasattr(m, "encoding"):
+            try:
+                check_encoding(str(m.encoding), f"{self.path} topic {topic}")
+            except BagError as e:
+                raise SequenceError(str(e)) from None
+            size = (int(m.width), int(m.height))
+            self.metadata[f"{side}_encoding"] = str(m.encoding)
+        else:
+            img = decode_image(m, f"{self.path} topic {topic}")
+            size = (img.shape[1], img.shape[0])
+            self.metadata[f"{side}_encoding"] = f"compressed/{m.format}"
+        return size
+
+    def _pair_and_select(self, stamps: dict[str, list]) -> int:
+        """Pair the images by header stamp (duplicates dropped), count what did not pair in `stats`,
+        select the frames and set their stamps; returns the number of pairs."""
+        cfg = self.cfg
         arrs, dups = {}, 0
         for side in ("left", "right"):
-            a = np.asarray(stamps[side], np.int64).reshape(-1, 2)
-            a = a[np.argsort(a[:, 0], kind="stable")]
-            keep = np.ones(len(a), bool)
-            keep[1:] = a[1:, 0] != a[:-1, 0]
-            dups += int((~keep).sum())
-            arrs[side] = a[keep]
+            arrs[side], n_dup = _sorted_unique_stamps(stamps[side])
+            dups += n_dup
         tol_ns = int(round(cfg.pair_tolerance_s * 1e9))
         il, ir = pair_by_stamp(arrs["left"][:, 0], arrs["right"][:, 0], tol_ns)
         n_pairs = len(il)
@@ -668,7 +739,10 @@ class BagSequence(Sequence):
         self._log_range = (int(min(L[:, 1].min(), R[:, 1].min())), int(max(L[:, 1].max(), R[:, 1].max())))
         sec, nsec = np.divmod(self._left_ns, 1_000_000_000)
         self.stamps = sec.astype(np.float64) + nsec.astype(np.float64) * 1e-9  # as header_stamp_s
-        self._finish_metadata(n_pairs)
+        return n_pairs
+
+    def _set_bag_ground_truth(self, gt_t: list[int], gt_T: list[np.ndarray]) -> None:
+        """The ground truth from the bag's pose messages (stamps in ns), interpolated at the frames."""
         gt, query = None, None
         if gt_t:
             t_ns = np.asarray(gt_t, np.int64)
@@ -677,8 +751,6 @@ class BagSequence(Sequence):
             query = (self._left_ns - origin).astype(np.float64) * 1e-9
             self.metadata["gt_messages"] = len(gt_t)
         self._set_ground_truth(gt, is_body=True, query=query)
-        log.info("%s: %d stereo pairs, %d selected, %dx%d, %s ground truth", self.path, n_pairs, len(self),
-                 self.image_size[0], self.image_size[1], "with" if self.ground_truth_body is not None else "no")
 
     # --- reading ---------------------------------------------------------------------------------
     def _iter_frames(self) -> Iterator[StereoFrame]:
