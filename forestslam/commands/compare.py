@@ -108,11 +108,48 @@ def parse_estimates(items: list[str]) -> dict[str, Path]:
     return out
 
 
-def run(args: argparse.Namespace) -> int:
+def _segment(arg: str, gt) -> float:
+    """The RPE segment length in metres: `auto` (the leaderboard's rule for the path) or a number."""
+    from forestslam.errors import UserError
+    from forestslam.evaluation import segment_length
+
+    if arg == "auto":
+        return segment_length(gt.path_length())
+    try:
+        seg = float(arg)
+    except ValueError:
+        raise UserError(f"--segment must be a number of metres or 'auto', got {arg!r}") from None
+    if seg <= 0:
+        raise UserError(f"--segment must be positive, got {seg}")
+    return seg
+
+
+def _add_run_trajectories(run_dir: Path, gt, ests: dict) -> None:
+    """A run folder's trajectories (forestslam-odometry/ba/slam), in the ground truth's frame."""
     from forestslam.commands.eval import in_gt_frame
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.evaluation import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown, segment_length
+    from forestslam.trajectory import Trajectory
+
+    if not run_dir.is_dir():
+        raise UserError(f"--run: run folder not found: {run_dir}")
+    cal = load_config(run_dir / "config.yaml").calibration if (run_dir / "config.yaml").is_file() else None
+    found = 0
+    for key, fname in RUN_TRAJECTORIES.items():
+        f = run_dir / fname
+        if f.is_file():
+            name = f"forestslam-{key}"
+            if name in ests:
+                raise UserError(f"--est name {name!r} is taken by the --run trajectory of that name")
+            ests[name] = in_gt_frame(Trajectory.read_tum(f), gt, cal, str(f))
+            found += 1
+    if not found:
+        raise UserError(f"--run {run_dir}: no {', '.join(RUN_TRAJECTORIES.values())} in the folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    from forestslam.errors import UserError
+    from forestslam.evaluation import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
     from forestslam.trajectory import Trajectory
 
     notes: list[str] = []
@@ -141,31 +178,8 @@ def run(args: argparse.Namespace) -> int:
     for name, path in est_files.items():
         ests[name] = read_trajectory(path, args.format, stamps)
     if args.run is not None:
-        if not args.run.is_dir():
-            raise UserError(f"--run: run folder not found: {args.run}")
-        cal = None
-        if (args.run / "config.yaml").is_file():
-            cal = load_config(args.run / "config.yaml").calibration
-        found = 0
-        for key, fname in RUN_TRAJECTORIES.items():
-            f = args.run / fname
-            if f.is_file():
-                name = f"forestslam-{key}"
-                if name in ests:
-                    raise UserError(f"--est name {name!r} is taken by the --run trajectory of that name")
-                ests[name] = in_gt_frame(Trajectory.read_tum(f), gt, cal, str(f))
-                found += 1
-        if not found:
-            raise UserError(f"--run {args.run}: no {', '.join(RUN_TRAJECTORIES.values())} in the folder")
-    if args.segment == "auto":
-        seg = segment_length(gt.path_length())
-    else:
-        try:
-            seg = float(args.segment)
-        except ValueError:
-            raise UserError(f"--segment must be a number of metres or 'auto', got {args.segment!r}") from None
-        if seg <= 0:
-            raise UserError(f"--segment must be positive, got {seg}")
+        _add_run_trajectories(args.run, gt, ests)
+    seg = _segment(args.segment, gt)
     rows = evaluate_many(ests, gt, segment_m=seg, mono=args.mono)
     table = metrics_table_markdown(rows, COMPARE_COLUMNS)
     if notes:
