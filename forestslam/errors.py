@@ -9,9 +9,9 @@ class UserError(Exception):
 
 def user_error_types() -> tuple[type[BaseException], ...]:
     """Error types of the library that the CLI reports as user errors (no traceback)."""
-    from forestslam.calibration import CalibrationError
+    from forestslam.datasets.calibration import CalibrationError
     from forestslam.config import ConfigError
-    from forestslam.trajectory import TrajectoryError
+    from forestslam.datasets.trajectory import TrajectoryError
     from frontend.features.base import FeatureFrontendError
     from frontend.weights import WeightsError
     from mapping.fusion import MapFileError

@@ -13,7 +13,7 @@ import numpy as np
 
 from forestslam.config import Config
 from forestslam.errors import UserError
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import inv_T
 from frontend.io import write_text_atomic
 
@@ -76,7 +76,7 @@ def write_trajectories(out: Path, cam_traj: dict[str, Trajectory], sequence: str
 
 def write_report(out: Path) -> None:
     try:
-        from forestslam.report import write_report as _write
+        from forestslam.reporting.report import write_report as _write
 
         _write(out)
     except Exception:  # the report is a view of what is written; a failure there must not lose the run
@@ -196,7 +196,7 @@ def write_local_ba(out: Path, stats: list) -> None:
                                 for r in rows]
     write_text_atomic(out / "local_ba.csv", "\n".join(lines) + "\n")
     try:
-        from forestslam.plots import plot_local_ba
+        from forestslam.reporting.plots import plot_local_ba
 
         plot_local_ba(np.array([r["kf_id"] for r in rows]), np.array([r["time_ms"] for r in rows]),
                       np.array([r["n_observations"] for r in rows]), out / "local_ba.png")
@@ -207,7 +207,7 @@ def write_local_ba(out: Path, stats: list) -> None:
 def write_plots(out: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, loops: list[tuple[int, int]],
                 kf_frame_index: dict[int, int], metrics: dict[str, Any]) -> None:
     try:
-        from forestslam import plots
+        from forestslam.reporting import plots
     except ImportError:
         return
     try:

@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from forestslam.calibration import StereoCalibration
+from forestslam.datasets.calibration import StereoCalibration
 from forestslam.config import Config, dump_config
 from forestslam.errors import UserError
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import inv_T
 from forestslam import outputs
 from frontend.io import write_text_atomic
@@ -42,7 +42,7 @@ log = logging.getLogger("forestslam.pipeline")
 def find_calibration(cfg: Config, sequence_path: Path, calibration_file: Path | None = None) -> StereoCalibration | None:
     """Calibration from an explicit file, else the config, else `<stem>.calib.yaml` beside the sequence."""
     if calibration_file is not None:
-        from forestslam.kalibr import read_calibration   # our layout or a Kalibr camchain
+        from forestslam.datasets.kalibr import read_calibration   # our layout or a Kalibr camchain
 
         return StereoCalibration.from_config(read_calibration(calibration_file))
     if cfg.calibration is not None:
@@ -142,9 +142,9 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     renamed onto it when complete (forestslam.runfolder): a folder holding an earlier run is
     refused unless `overwrite`; a failed or interrupted run leaves `out` as it was. `atomic=False`
     writes straight into `out` (for sweeps, whose study folder is atomic as a whole).
-    `rerun`: also write a Rerun recording (.rrd) there (forestslam.rerun_out)."""
+    `rerun`: also write a Rerun recording (.rrd) there (forestslam.reporting.rerun)."""
     from forestslam.runfolder import check_output_folder, output_folder
-    from forestslam.sequence import open_sequence
+    from forestslam.datasets.sequence import open_sequence
 
     bag = Path(bag)
     out = Path(out)
@@ -390,7 +390,7 @@ def _stage_metrics(cfg: Config, seq, st: Stages, state: RunState, bag: Path, bes
 
 def _evaluate_trajectories(cfg: Config, gt: Trajectory, cam_traj: dict[str, Trajectory], st: Stages,
                            state: RunState, T_left_rect: np.ndarray, metrics: dict[str, Any]) -> None:
-    from forestslam.evaluation import evaluate, segment_length
+    from forestslam.evaluation.trajectory import evaluate, segment_length
 
     seg = segment_length(gt.path_length(), cfg.eval)
     metrics["rpe_segment_m"] = seg
@@ -424,7 +424,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None)
     st = build_stages(cfg, fe, camera)
     recorder = None
     if rerun is not None:
-        from forestslam.rerun_out import RerunRecorder
+        from forestslam.reporting.rerun import RerunRecorder
 
         recorder = RerunRecorder(rerun, camera)
     state = RunState()

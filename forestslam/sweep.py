@@ -76,16 +76,16 @@ def run_pipeline_task(task: SweepTask) -> dict[str, Any]:
 
 def match_pictures(cfg, bag: Path, out: Path) -> dict[str, Any] | None:
     """Match pictures (and precision/matching score) of `cfg.features` on `bag` into `out`, through
-    `forestslam.match_eval.run_match_eval(cfg, bag, out) -> dict` when that module provides it.
+    `forestslam.evaluation.matching.run_match_eval(cfg, bag, out) -> dict` when that module provides it.
     A failure here is logged, never fatal: the pictures illustrate a run, they are not the run."""
     try:
-        from forestslam import match_eval
+        from forestslam.evaluation import matching as match_eval
     except ImportError:
-        log.warning("match pictures skipped: forestslam.match_eval is not available")
+        log.warning("match pictures skipped: forestslam.evaluation.matching is not available")
         return None
     fn = getattr(match_eval, "run_match_eval", None)
     if not callable(fn):
-        log.warning("match pictures skipped: forestslam.match_eval has no run_match_eval(cfg, bag, out)")
+        log.warning("match pictures skipped: forestslam.evaluation.matching has no run_match_eval(cfg, bag, out)")
         return None
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -103,8 +103,8 @@ def evaluate_task(task: SweepTask) -> dict[str, Any]:
     it to `<out_dir>/metrics.json`."""
     import json
 
-    from forestslam.evaluation import evaluate, segment_length
-    from forestslam.trajectory import Trajectory
+    from forestslam.evaluation.trajectory import evaluate, segment_length
+    from forestslam.datasets.trajectory import Trajectory
     from frontend.io import write_text_atomic
 
     k = task.kwargs
@@ -349,7 +349,7 @@ def ablation_tables(results: Sequence[SweepResult], *, features: Sequence[str], 
     is that sequence; the mean over bags when there are several. Tasks carry params bag/features/blur.
 
     Returns (markdown, data) with data[metric][bag][features][K] = value or None."""
-    from forestslam import published
+    from forestslam.evaluation import published
 
     by_key = {(r.params.get("bag"), r.params.get("features"), int(r.params.get("blur", 0))): r for r in results}
     bags = list(dict.fromkeys(r.params.get("bag") for r in results))
@@ -379,7 +379,7 @@ def leaderboard_tables(results: Sequence[SweepResult]) -> tuple[str, dict[str, A
     sequences, columns: systems): our trajectories (odometry-only, BA-only, full SLAM), and the
     published systems for the sequences that are real BotanicGarden ones; then ATE RMSE per
     sequence. Tasks carry params `sequence` (the bag name)."""
-    from forestslam import published
+    from forestslam.evaluation import published
 
     trajs = _trajectory_names(results) or ["odometry"]
     seqs = [(r.params.get("sequence") or r.name, published.match_sequence(r.params.get("sequence") or r.name), r)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from forestslam.bagio import BagWriter, write_stereo_bag
+from forestslam.datasets.bagio import BagWriter, write_stereo_bag
 from forestslam.cli import main
 from forestslam.runfolder import MARKER, is_complete
 from frontend.geometry import make_T
@@ -44,7 +44,7 @@ def error_line(err: str) -> str:
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     """A 30-frame synthetic forest bag (240x150) with calibration, ground truth and scan."""
-    from forestslam.synth import synthesize
+    from forestslam.datasets.synth import synthesize
 
     d = tmp_path_factory.mktemp("synth")
     res = synthesize(d, "s", 30, "straight", seed=2, scale=0.25, progress=False, still_s=0.3,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from forestslam.bagio import (
+from forestslam.datasets.bagio import (
     WRITABLE_ENCODINGS,
     BagError,
     BagWriter,
@@ -145,7 +145,7 @@ def test_short_image_data_is_an_error():
 
 
 def test_compressed_png_decodes_to_rgb(tmp_path):
-    from forestslam.bagio import typestore_for
+    from forestslam.datasets.bagio import typestore_for
 
     rgb = random_rgb(9)
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

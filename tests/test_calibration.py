@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from forestslam.calibration import CalibrationError, StereoCalibration
+from forestslam.datasets.calibration import CalibrationError, StereoCalibration
 from forestslam.config import load_config
 from frontend.geometry import inv_T, transform_points
 from frontend.types import StereoFrame

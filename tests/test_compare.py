@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from forestslam.cli import main
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import R_to_quat_xyzw, make_T
 
 D = 0.05   # the perturbation: every pose lifted or lowered by 5 cm, alternately
@@ -107,7 +107,7 @@ def test_an_earlier_comparison_is_refused_without_overwrite(files, capsys):
 
 
 def test_bad_kitti_and_euroc_rows_are_named(files):
-    from forestslam.trajectory import TrajectoryError
+    from forestslam.datasets.trajectory import TrajectoryError
 
     bad = files / "bad.kitti"
     bad.write_text("2 0 0 0 0 1 0 0 0 0 1 0\n")

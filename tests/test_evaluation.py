@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from forestslam.config import EvalConfig
-from forestslam.evaluation import (TrajectoryMetrics, evaluate, evaluate_many, metrics_table_json,
+from forestslam.evaluation.trajectory import (TrajectoryMetrics, evaluate, evaluate_many, metrics_table_json,
                                    metrics_table_markdown, segment_length)
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import make_T
 
 

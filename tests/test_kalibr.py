@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import yaml
 
-from forestslam.calibration import StereoCalibration
+from forestslam.datasets.calibration import StereoCalibration
 from forestslam.cli import main
 from forestslam.config import load_config
 from forestslam.errors import UserError
-from forestslam.kalibr import read_calibration, read_T_body_cam
+from forestslam.datasets.kalibr import read_calibration, read_T_body_cam
 from frontend.geometry import inv_T, make_T
 from frontend.types import StereoFrame
 
@@ -116,7 +116,7 @@ def test_missing_key_is_named(tmp_path, ours):
 def test_describe_gives_opencv_rectification_rotations(ours):
     import cv2
 
-    from forestslam.kalibr import describe
+    from forestslam.datasets.kalibr import describe
 
     sc = StereoCalibration.from_config(ours)
     T_rl = inv_T(sc.T_left_right)
@@ -147,7 +147,7 @@ def test_calib_show_prints_what_was_read(tmp_path, ours, capsys):
 
 
 def test_run_takes_a_kalibr_camchain_and_a_body_transform(tmp_path):
-    from forestslam.synth import synthesize
+    from forestslam.datasets.synth import synthesize
 
     res = synthesize(tmp_path / "seq", "k", frames=8, trajectory="loop", seed=3, scale=0.25, progress=False,
                      still_s=0.2, map_spacing=0.1, map_radius=8.0)

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from backend.backend import Backend
 from backend.config import BackendConfig
-from forestslam.synth import ForestWorld
+from forestslam.datasets.synth import ForestWorld
 from frontend.config import FeaturesConfig, StereoConfig
 from frontend.features import create_frontend
 from frontend.geometry import inv_T, make_T, pose_error

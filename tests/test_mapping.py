@@ -486,7 +486,7 @@ def _write_cloud(path, pts):
 
 def test_map_eval_cli(tmp_path, capsys):
     from forestslam.cli import main
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
 
     gt = _scene(6000, 0)
     T_gt_world = make_T(_rot(0, 0, 90), [10.0, 0.0, 0.0])
@@ -509,7 +509,7 @@ def test_map_eval_cli_visibility_crop(tmp_path):
     import yaml
 
     from forestslam.cli import main
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
 
     cam = dict(fx=CAM.fx, fy=CAM.fy, cx=CAM.cx, cy=CAM.cy, width=CAM.width, height=CAM.height)
     calib = {"calibration": {"left": cam, "right": cam,

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import yaml
 
-from forestslam.match_eval import (epipolar_errors, evaluate_pair, evaluate_sequence, fundamental_from_pose,
+from forestslam.evaluation.matching import (epipolar_errors, evaluate_pair, evaluate_sequence, fundamental_from_pose,
                                    select_pairs)
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.config import FeaturesConfig
 from frontend.features import create_frontend
 from frontend.geometry import inv_T, make_T, project, transform_points
@@ -95,7 +95,7 @@ def _write_folder_sequence(root, n=3, w=240, h=150, f=180.0, wrong_gt=False):
 
 
 def test_orb_on_a_rendered_sequence_is_precise_and_a_wrong_ground_truth_is_not(tmp_path):
-    from forestslam.sequence import open_sequence
+    from forestslam.datasets.sequence import open_sequence
 
     fe = create_frontend(FeaturesConfig(name="orb+bf", max_keypoints=500))
     good = evaluate_sequence(open_sequence(_write_folder_sequence(tmp_path / "good")), fe, n_pairs=5,

@@ -36,8 +36,8 @@ def test_without_pyorbslam3_the_command_says_how_to_install(tmp_path, capsys, mo
 
 def test_orbslam3_stereo_run_gives_a_trajectory(tmp_path, capsys):
     pytest.importorskip("pyorbslam3")
-    from forestslam.synth import synthesize
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.synth import synthesize
+    from forestslam.datasets.trajectory import Trajectory
 
     res = synthesize(tmp_path / "seq", "p", frames=16, trajectory="loop", seed=7, scale=0.5, progress=False,
                      still_s=0.2, map_spacing=0.1, map_radius=8.0)
@@ -48,7 +48,7 @@ def test_orbslam3_stereo_run_gives_a_trajectory(tmp_path, capsys):
     est = Trajectory.read_tum(out / peer.TRAJECTORY_FILE)
     gt = Trajectory.read_tum(out / peer.GT_FILE)
     assert len(est) >= 12 and est.frame == "left_camera"
-    from forestslam.evaluation import evaluate
+    from forestslam.evaluation.trajectory import evaluate
 
     m = evaluate(est, gt, segment_m=1.0)
     assert m.ate_rmse_m is not None and m.ate_rmse_m < 0.05

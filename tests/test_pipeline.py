@@ -14,8 +14,8 @@ import pytest
 from forestslam.config import load_config
 from forestslam.paths import config_path
 from forestslam.pipeline import run_sequence
-from forestslam.synth import synthesize
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.synth import synthesize
+from forestslam.datasets.trajectory import Trajectory
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestslam.evaluation import evaluate_many
-from forestslam.plots import plot_run
-from forestslam.report import build_report_html, write_report
-from forestslam.trajectory import Trajectory
+from forestslam.evaluation.trajectory import evaluate_many
+from forestslam.reporting.plots import plot_run
+from forestslam.reporting.report import build_report_html, write_report
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import make_T
 
 CHROMIUM = "/usr/bin/chromium"

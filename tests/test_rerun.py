@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from forestslam.cli import main
-from forestslam.synth import synthesize
+from forestslam.datasets.synth import synthesize
 
 
 @pytest.fixture(scope="module")

@@ -13,11 +13,11 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from forestslam.bagio import BagWriter, write_stereo_bag
-from forestslam.calibration import CalibrationError, PinholeCamera, StereoCalibration
+from forestslam.datasets.bagio import BagWriter, write_stereo_bag
+from forestslam.datasets.calibration import CalibrationError, PinholeCamera, StereoCalibration
 from forestslam.config import DatasetConfig, load_config
 from forestslam.errors import UserError
-from forestslam.sequence import (
+from forestslam.datasets.sequence import (
     BagSequence,
     FolderSequence,
     SequenceError,
@@ -25,7 +25,7 @@ from forestslam.sequence import (
     pair_by_stamp,
     select_indices,
 )
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import inv_T, make_T
 
 H, W = 40, 64
@@ -127,7 +127,7 @@ def test_pairing_with_a_dropped_right_frame(tmp_path, caplog):
             bag.write(LEFT, bag.image_msg(t, l, "rgb8"))
             if k != dropped:
                 bag.write(RIGHT, bag.image_msg(t + 0.001, r, "rgb8"))
-    with caplog.at_level(logging.WARNING, logger="forestslam.sequence"):
+    with caplog.at_level(logging.WARNING, logger="forestslam.datasets.sequence"):
         seq = open_sequence(tmp_path / "d.bag", DatasetConfig(gt_topic=None, pair_tolerance_s=0.005))
     assert len(seq) == n - 1
     assert seq.stats["unpaired_left"] == 1 and seq.stats["unpaired_right"] == 0

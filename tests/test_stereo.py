@@ -196,8 +196,8 @@ def test_matcher_rejects_bad_settings():
 def test_sgbm_on_the_synthetic_forest_matches_ray_cast_depth():
     """The forest renderer with an ideal (distortion-free, already rectified) 240x150 rig: median
     disparity error about 0.2 px (2-4 % in depth, mostly far trees), > 85 % of surface pixels valid."""
-    from forestslam.calibration import PinholeCamera, StereoCalibration
-    from forestslam.synth.world import ForestWorld, default_calibration
+    from forestslam.datasets.calibration import PinholeCamera, StereoCalibration
+    from forestslam.datasets.synth.world import ForestWorld, default_calibration
 
     K = np.array([[160.0, 0.0, 119.5], [0.0, 160.0, 74.5], [0.0, 0.0, 1.0]])
     T_left_right = np.eye(4)

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestslam.evaluation import evaluate
+from forestslam.evaluation.trajectory import evaluate
 from forestslam.sweep import (SweepTask, evaluate_task, results_rows, results_table_markdown, run_grid)
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import make_T
 
 

@@ -10,11 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from forestslam.calibration import StereoCalibration
+from forestslam.datasets.calibration import StereoCalibration
 from forestslam.config import load_config
-from forestslam.synth import ForestWorld, synthesize
-from forestslam.synth.path import RobotPath
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.synth import ForestWorld, synthesize
+from forestslam.datasets.synth.path import RobotPath
+from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import inv_T, make_T, pose_error, transform_points
 
 # a tiny sequence: 240x150, 8 frames, moving from the third frame on
@@ -46,7 +46,7 @@ def _calib(res) -> StereoCalibration:
 def _read_bag(path):
     from rosbags.highlevel import AnyReader
 
-    from forestslam.bagio import decode_image, header_stamp_s, pose_from_msg
+    from forestslam.datasets.bagio import decode_image, header_stamp_s, pose_from_msg
 
     out: dict[str, list] = {}
     with AnyReader([path]) as reader:

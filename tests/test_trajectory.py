@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from forestslam.trajectory import Trajectory, TrajectoryError
+from forestslam.datasets.trajectory import Trajectory, TrajectoryError
 from frontend.geometry import make_T, pose_error
 from scipy.spatial.transform import Rotation
 

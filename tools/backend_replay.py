@@ -30,9 +30,9 @@ def record(a: argparse.Namespace) -> None:
     from tqdm import tqdm
 
     from forestslam.config import load_config
-    from forestslam.evaluation import segment_length
+    from forestslam.evaluation.trajectory import segment_length
     from forestslam.pipeline import RunState, _FrameRecord, _make_frontend, find_calibration
-    from forestslam.sequence import open_sequence
+    from forestslam.datasets.sequence import open_sequence
     from frontend.degrade import apply_degradation
     from frontend.tracker import Tracker
 
@@ -86,9 +86,9 @@ def _chord_errors(traj, gt, segment_m: float) -> np.ndarray:
 def replay(a: argparse.Namespace) -> None:
     from backend import Backend
     from forestslam.config import load_config
-    from forestslam.evaluation import evaluate
+    from forestslam.evaluation.trajectory import evaluate
     from forestslam.pipeline import anchored_trajectory
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
     from frontend.geometry import inv_T
 
     with open(a.recording, "rb") as f:
@@ -144,7 +144,7 @@ def replay(a: argparse.Namespace) -> None:
 
 
 def _truth_report(d: dict, be) -> None:
-    from forestslam.synth.world import ForestWorld, default_calibration
+    from forestslam.datasets.synth.world import ForestWorld, default_calibration
 
     meta = d["synth"]
     if not meta:

@@ -72,7 +72,7 @@ def synthetic_frames(n: int, w: int, h: int, seed: int = 0) -> tuple[list[tuple[
 
 
 def bag_frames(path: str, n: int, w: int, h: int):
-    from forestslam.sequence import open_sequence
+    from forestslam.datasets.sequence import open_sequence
 
     seq = open_sequence(path)
     if seq.calibration is None:

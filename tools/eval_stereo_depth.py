@@ -44,7 +44,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(a.threads)
-    from forestslam.synth.world import ForestWorld
+    from forestslam.datasets.synth.world import ForestWorld
     from frontend.config import FeaturesConfig, StereoConfig
     from frontend.features import create_frontend
     from frontend.stereo import StereoMatcher

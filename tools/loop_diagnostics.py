@@ -67,7 +67,7 @@ def _read_keyframes(path: Path) -> dict[int, float]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
     from loop.evaluation import Thresholds, evaluate_loops
 
     run = Path(args.out_dir)
@@ -88,7 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     gt = Trajectory.read_tum(args.gt)
     if args.calib:
-        from forestslam.calibration import StereoCalibration
+        from forestslam.datasets.calibration import StereoCalibration
         from forestslam.config import load_config
 
         calib = StereoCalibration.from_config(load_config(calibration=args.calib).calibration)
@@ -115,7 +115,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_synthetic(args: argparse.Namespace) -> int:
     import torch
 
-    from forestslam.synth import ForestWorld
+    from forestslam.datasets.synth import ForestWorld
     from frontend.config import FeaturesConfig, StereoConfig
     from frontend.features import create_frontend
     from frontend.stereo import StereoMatcher

@@ -26,8 +26,8 @@ def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from planar_scene import forest_like_scene, small_camera
 
-    from forestslam.calibration import PinholeCamera, StereoCalibration
-    from forestslam.synth.world import ForestWorld, default_calibration
+    from forestslam.datasets.calibration import PinholeCamera, StereoCalibration
+    from forestslam.datasets.synth.world import ForestWorld, default_calibration
     from frontend.config import StereoConfig
     from frontend.stereo import StereoMatcher
     from frontend.types import Features, StereoCamera

@@ -32,8 +32,8 @@ def main() -> None:
 
     from tqdm import tqdm
 
-    from forestslam.calibration import PinholeCamera, StereoCalibration
-    from forestslam.synth.world import ForestWorld, default_calibration
+    from forestslam.datasets.calibration import PinholeCamera, StereoCalibration
+    from forestslam.datasets.synth.world import ForestWorld, default_calibration
     from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
     from frontend.features import create_frontend
     from frontend.geometry import inv_T, project, transform_points

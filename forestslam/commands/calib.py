@@ -28,7 +28,7 @@ def _vec(v, nd: int = 4) -> str:
 
 
 def run_show(args: argparse.Namespace) -> int:
-    from forestslam.kalibr import describe, file_layout, read_calibration, read_T_body_cam
+    from forestslam.datasets.kalibr import describe, file_layout, read_calibration, read_T_body_cam
 
     layout = "Kalibr camchain" if file_layout(args.file) == "kalibr" else "forest-slam calibration"
     cal = read_calibration(args.file)

@@ -81,7 +81,7 @@ def detect_format(path: Path) -> str:
 def read_trajectory(path: Path, fmt: str, stamps=None, what: str = "--est"):
     """A trajectory file in `fmt`; KITTI poses get `stamps` (KITTI files have none)."""
     from forestslam.errors import UserError
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
 
     if fmt == "tum":
         return Trajectory.read_tum(path)
@@ -111,7 +111,7 @@ def parse_estimates(items: list[str]) -> dict[str, Path]:
 def _segment(arg: str, gt) -> float:
     """The RPE segment length in metres: `auto` (the leaderboard's rule for the path) or a number."""
     from forestslam.errors import UserError
-    from forestslam.evaluation import segment_length
+    from forestslam.evaluation.trajectory import segment_length
 
     if arg == "auto":
         return segment_length(gt.path_length())
@@ -129,7 +129,7 @@ def _add_run_trajectories(run_dir: Path, gt, ests: dict) -> None:
     from forestslam.commands.eval import in_gt_frame
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
 
     if not run_dir.is_dir():
         raise UserError(f"--run: run folder not found: {run_dir}")
@@ -149,8 +149,8 @@ def _add_run_trajectories(run_dir: Path, gt, ests: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from forestslam.errors import UserError
-    from forestslam.evaluation import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
-    from forestslam.trajectory import Trajectory
+    from forestslam.evaluation.trajectory import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
+    from forestslam.datasets.trajectory import Trajectory
 
     notes: list[str] = []
     if args.out:
@@ -186,8 +186,8 @@ def run(args: argparse.Namespace) -> int:
         table += "".join(f"- {n}\n" for n in notes)
     print(table, end="")
     if args.out:
-        from forestslam.plots import write_standard_plots
-        from forestslam.report import build_compare_html
+        from forestslam.reporting.plots import write_standard_plots
+        from forestslam.reporting.report import build_compare_html
         from forestslam.runfolder import output_folder
         from frontend.io import write_text_atomic
 

@@ -14,7 +14,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.paths import config_path
     from forestslam.pipeline import run_sequence
-    from forestslam.synth import synthesize
+    from forestslam.datasets.synth import synthesize
 
     t_start = time.perf_counter()
     out = Path(args.out)

@@ -65,8 +65,8 @@ def in_gt_frame(t, gt, calibration, source: str):
 def run(args: argparse.Namespace) -> int:
     from forestslam.config import EvalConfig, load_config
     from forestslam.errors import UserError
-    from forestslam.evaluation import evaluate_many, metrics_table_json, metrics_table_markdown
-    from forestslam.trajectory import Trajectory
+    from forestslam.evaluation.trajectory import evaluate_many, metrics_table_json, metrics_table_markdown
+    from forestslam.datasets.trajectory import Trajectory
 
     if args.out:
         from forestslam.runfolder import check_output_folder
@@ -90,8 +90,8 @@ def run(args: argparse.Namespace) -> int:
     rows = evaluate_many(ests, gt, segment_m=seg, cfg=ecfg, mono=args.mono)
     print(metrics_table_json(rows) if args.json else metrics_table_markdown(rows), end="" if not args.json else "\n")
     if args.out:
-        from forestslam.plots import write_standard_plots
-        from forestslam.report import write_report
+        from forestslam.reporting.plots import write_standard_plots
+        from forestslam.reporting.report import write_report
         from forestslam.runfolder import output_folder
         from frontend.io import write_text_atomic
 

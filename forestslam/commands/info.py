@@ -8,7 +8,7 @@ from pathlib import Path
 
 def cmd_info(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
-    from forestslam.sequence import open_sequence
+    from forestslam.datasets.sequence import open_sequence
 
     cfg = load_config(args.config, list(args.set) + (["dataset.skip_corrupt=true"] if args.skip_corrupt else []))
     seq = open_sequence(args.bag, cfg.dataset)

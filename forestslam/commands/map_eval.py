@@ -101,7 +101,7 @@ def read_transform(path: Path) -> np.ndarray:
 
 def _camera_poses(traj, calib_path: Path, max_views: int):
     """Rectified-left-camera poses (at most `max_views`, evenly spaced) and camera for the visibility crop."""
-    from forestslam.calibration import StereoCalibration
+    from forestslam.datasets.calibration import StereoCalibration
     from forestslam.config import load_config
 
     cal_cfg = load_config(None, calibration=calib_path).calibration
@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     T = read_transform(args.T_gt_world) if args.T_gt_world else None
     positions = poses = camera = None
     if args.trajectory:
-        from forestslam.trajectory import Trajectory
+        from forestslam.datasets.trajectory import Trajectory
 
         traj = Trajectory.read_tum(args.trajectory)
         positions = traj.positions

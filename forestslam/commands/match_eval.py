@@ -1,5 +1,5 @@
 """`forest-slam match-eval`: precision and matching score of a feature front end on nearby frame
-pairs, from ground-truth epipolar error (see forestslam/match_eval.py for the definitions)."""
+pairs, from ground-truth epipolar error (see forestslam/evaluation/matching.py for the definitions)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ JSON_NAME = "match_eval.json"
 
 
 def add_parser(subparsers) -> None:
-    from forestslam.match_eval import DEFAULT_MIN_TRANSLATION_M, DEFAULT_THRESHOLD_PX
+    from forestslam.evaluation.matching import DEFAULT_MIN_TRANSLATION_M, DEFAULT_THRESHOLD_PX
 
     p = subparsers.add_parser(
         "match-eval", help="precision and matching score of a front end from ground-truth epipolar error",
@@ -46,12 +46,12 @@ def _fmt(v: float, nd: int = 3) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from forestslam.calibration import StereoCalibration
+    from forestslam.datasets.calibration import StereoCalibration
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.match_eval import average, evaluate_sequence
+    from forestslam.evaluation.matching import average, evaluate_sequence
     from forestslam.runfolder import check_output_folder, output_folder
-    from forestslam.sequence import load_calibration_file, open_sequence
+    from forestslam.datasets.sequence import load_calibration_file, open_sequence
     from frontend.features import create_frontend
     from frontend.io import write_text_atomic
 
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _evaluate(args, cfg, fe, seqs, out: Path, final: Path):
     """Evaluate every sequence, writing pictures and the JSON into `out` (named as `final` in the JSON)."""
-    from forestslam.match_eval import average, evaluate_sequence
+    from forestslam.evaluation.matching import average, evaluate_sequence
     from frontend.io import write_text_atomic
 
     results = []

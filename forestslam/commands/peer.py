@@ -46,7 +46,7 @@ def run_orbslam3(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     cal = cfg.calibration
     if args.calib is not None:
-        from forestslam.kalibr import read_calibration
+        from forestslam.datasets.kalibr import read_calibration
 
         cal = read_calibration(args.calib)
     with output_folder(args.out, args.overwrite, "peer") as tmp:
@@ -59,8 +59,8 @@ def run_orbslam3(args: argparse.Namespace) -> int:
     print(f"vocabulary: {res.vocabulary}")
     print(f"trajectory: {traj}")
     if gt_file is not None:
-        from forestslam.evaluation import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
-        from forestslam.trajectory import Trajectory
+        from forestslam.evaluation.trajectory import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
+        from forestslam.datasets.trajectory import Trajectory
 
         gt = Trajectory.read_tum(gt_file)
         rows = evaluate_many({"orbslam3": Trajectory.read_tum(traj)}, gt)

@@ -107,8 +107,8 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
 def calibration_from_args(cfg, args: argparse.Namespace):
     """The config with `--calib FILE` (ours or a Kalibr camchain) as its `calibration:` section, so
     the run folder's config.yaml records it, and `--body-from-cam FILE` as its T_body_cam."""
-    from forestslam.kalibr import read_calibration, read_T_body_cam
-    from forestslam.sequence import find_calibration_file
+    from forestslam.datasets.kalibr import read_calibration, read_T_body_cam
+    from forestslam.datasets.sequence import find_calibration_file
 
     cal = cfg.calibration
     if args.calib is not None:

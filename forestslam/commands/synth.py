@@ -14,8 +14,8 @@ def _synthesize_atomic(args: argparse.Namespace) -> dict:
 
     from forestslam.errors import UserError
     from forestslam.runfolder import output_folder
-    from forestslam.synth import synthesize
-    from forestslam.synth.writer import sequence_files
+    from forestslam.datasets.synth import synthesize
+    from forestslam.datasets.synth.writer import sequence_files
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():

@@ -160,9 +160,9 @@ class PeerResult:
 
 
 def _open(bag: Path, dataset: dict, calibration: dict | None):
-    from forestslam.calibration import StereoCalibration
+    from forestslam.datasets.calibration import StereoCalibration
     from forestslam.config import CalibrationConfig, DatasetConfig
-    from forestslam.sequence import open_sequence
+    from forestslam.datasets.sequence import open_sequence
 
     calib = None if calibration is None else StereoCalibration.from_config(CalibrationConfig.model_validate(calibration))
     seq = open_sequence(bag, DatasetConfig.model_validate(dataset), calibration=calib)
@@ -212,7 +212,7 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
     if why:
         raise UserError(why)
     from forestslam.config import DatasetConfig
-    from forestslam.trajectory import Trajectory
+    from forestslam.datasets.trajectory import Trajectory
     from frontend.geometry import inv_T
 
     bag, out = Path(bag), Path(out)

@@ -39,7 +39,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from forestslam.config import EvalConfig
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import yaml
 
-from forestslam.synth.path import KINDS
-from forestslam.synth.world import CAMERA_HEIGHT_M, GT_RATE_FACTOR, ForestWorld
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.synth.path import KINDS
+from forestslam.datasets.synth.world import CAMERA_HEIGHT_M, GT_RATE_FACTOR, ForestWorld
+from forestslam.datasets.trajectory import Trajectory
 from frontend.io import atomic_path, write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -160,7 +160,7 @@ def _frame_stream(world: ForestWorld, world_args: tuple, world_kwargs: dict, fra
 
 def _write_bag(path: Path, world: ForestWorld, images, dataset) -> dict[str, int]:
     """The ROS1 bag of the stereo `images` and the body poses at the ground-truth rate; message counts."""
-    from forestslam.bagio import write_stereo_bag
+    from forestslam.datasets.bagio import write_stereo_bag
 
     gt_stream = ((float(t), T) for t, T in zip(world.gt_stamps, world.gt_T_w_body))
     return write_stereo_bag(path, images, gt_stream, left_topic=dataset.left_topic,

@@ -186,7 +186,7 @@ def evaluate_sequence(seq, frontend, n_pairs: int = 50, threshold_px: float = DE
                       n_images: int = 4, image_dir: str | Path | None = None, name: str | None = None,
                       progress: bool = True) -> SequenceMatchEval:
     """Precision and matching score of `frontend` on pairs of rectified left images of `seq`
-    (a forestslam.sequence.Sequence with calibration and ground truth)."""
+    (a forestslam.datasets.sequence.Sequence with calibration and ground truth)."""
     from forestslam.errors import UserError
     from frontend.degrade import apply_degradation
 

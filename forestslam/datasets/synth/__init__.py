@@ -6,7 +6,7 @@ ground truth, calibration, a ground-truth scan and metadata. Geometry is in scen
 trajectories in path.py, the world-fixed textures in textures.py.
 """
 
-from forestslam.synth.world import ForestWorld
-from forestslam.synth.writer import synthesize
+from forestslam.datasets.synth.world import ForestWorld
+from forestslam.datasets.synth.writer import synthesize
 
 __all__ = ["ForestWorld", "synthesize"]

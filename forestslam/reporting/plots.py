@@ -16,7 +16,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from forestslam.trajectory import Trajectory
+from forestslam.datasets.trajectory import Trajectory
 from frontend.io import write_bytes_atomic
 
 log = logging.getLogger(__name__)
@@ -261,7 +261,7 @@ def plot_run(out_dir: str | Path, trajectories: Mapping[str, Trajectory], gt: Tr
     `trajectories` entries are reused when they are `TrajectoryMetrics` with `detail` (else the
     trajectories are evaluated again with `rpe_segment_m`). Without ground truth: top-down and
     position/speed pictures of the raw trajectories, and the loops."""
-    from forestslam.evaluation import TrajectoryMetrics, evaluate, segment_length
+    from forestslam.evaluation.trajectory import TrajectoryMetrics, evaluate, segment_length
 
     out = Path(out_dir)
     trajectories = {n: t for n, t in trajectories.items() if len(t)}

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from forestslam.calibration import PinholeCamera, StereoCalibration
-from forestslam.synth import scene as sc
-from forestslam.synth.path import RobotPath, body_poses, speed_profile
-from forestslam.synth.textures import TextureSet, triplanar
+from forestslam.datasets.calibration import PinholeCamera, StereoCalibration
+from forestslam.datasets.synth import scene as sc
+from forestslam.datasets.synth.path import RobotPath, body_poses, speed_profile
+from forestslam.datasets.synth.textures import TextureSet, triplanar
 
 log = logging.getLogger(__name__)
 

@@ -175,7 +175,7 @@ def read_T_body_cam(path: str | os.PathLike) -> tuple[np.ndarray, str]:
 def describe(cal: CalibrationConfig) -> dict[str, Any]:
     """What a user checks in a calibration: image size, baseline, the rectified camera and how far
     rectification turns each camera (degrees about x, y, z of the rotation vector, and in total)."""
-    from forestslam.calibration import StereoCalibration
+    from forestslam.datasets.calibration import StereoCalibration
 
     sc = StereoCalibration.from_config(cal)
     cam = sc.rectified_camera

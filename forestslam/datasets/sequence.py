@@ -24,7 +24,7 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from forestslam.bagio import (
+from forestslam.datasets.bagio import (
     COMPRESSED_IMAGE_TYPE,
     IMAGE_TYPE,
     BagError,
@@ -33,10 +33,10 @@ from forestslam.bagio import (
     normalize_msgtype,
     pose_from_msg,
 )
-from forestslam.calibration import StereoCalibration
+from forestslam.datasets.calibration import StereoCalibration
 from forestslam.config import DatasetConfig
 from forestslam.errors import UserError
-from forestslam.trajectory import Trajectory, TrajectoryError
+from forestslam.datasets.trajectory import Trajectory, TrajectoryError
 from frontend.geometry import inv_T
 from frontend.types import StereoFrame
 
@@ -73,7 +73,7 @@ def find_calibration_file(path: Path) -> Path | None:
 
 def load_calibration_file(path: Path) -> StereoCalibration:
     """A calibration YAML (top-level `calibration:` mapping, or the mapping itself), or a Kalibr camchain."""
-    from forestslam.kalibr import read_calibration
+    from forestslam.datasets.kalibr import read_calibration
 
     return StereoCalibration.from_config(read_calibration(path))
 

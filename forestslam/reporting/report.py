@@ -18,8 +18,8 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping
 
-from forestslam.evaluation import table_cells
-from forestslam.plots import PLOT_FILES
+from forestslam.evaluation.trajectory import table_cells
+from forestslam.reporting.plots import PLOT_FILES
 from frontend.io import write_text_atomic
 
 log = logging.getLogger(__name__)

@@ -1,0 +1,2 @@
+"""Evaluation: trajectories (RPE/ATE by the BotanicGarden protocol, with evo), matching precision, and
+the published numbers they are compared with."""

@@ -1,0 +1,1 @@
+"""Reporting: plots, the HTML report, and the Rerun recording of a run."""
