@@ -3,14 +3,11 @@ warped Lucas-Kanade track (frontend/anchored.py)."""
 
 from __future__ import annotations
 
-import os
-import sys
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(__file__))
-from planar_scene import forest_like_scene, small_camera  # noqa: E402
+from forestslam.testing.planar_scene import forest_like_scene, small_camera
 
 from frontend.anchored import disparity_planes, plane_affines, track_warped
 from frontend.geometry import inv_T, make_T, project, transform_points

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from backend import Backend, LocalBAStats
 from backend.config import BackendConfig
 from backend.graph import FactorModels, observation_chi2
-from backend.simulate import default_camera, forward_trajectory, landmarks_ahead, make_sequence, perturb
+from forestslam.testing.backend_scenes import default_camera, forward_trajectory, landmarks_ahead, make_sequence, perturb
 from backend.tracks import Observation, Tracks
 from frontend.geometry import inv_T, make_T, pose_error, transform_points
 

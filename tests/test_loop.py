@@ -165,7 +165,7 @@ def test_stereo_cross_check_rejects_geometry_that_pnp_alone_accepts(forest):
 def test_twin_textures_on_other_geometry_are_rejected():
     """Textured boards: the same texture set pasted on boards of another arrangement is rejected,
     the same arrangement seen from a nearby viewpoint is accepted."""
-    from planar_scene import Plane, PlanarScene, noise_texture, small_camera
+    from forestslam.testing.planar_scene import Plane, PlanarScene, noise_texture, small_camera
 
     def scene(layout_seed: int) -> PlanarScene:
         rt, rl = np.random.default_rng(0), np.random.default_rng(layout_seed)

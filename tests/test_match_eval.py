@@ -4,8 +4,6 @@ image-folder sequence, and the command's JSON and pictures."""
 from __future__ import annotations
 
 import json
-import os
-import sys
 
 import cv2
 import numpy as np
@@ -20,8 +18,7 @@ from frontend.features import create_frontend
 from frontend.geometry import inv_T, make_T, project, transform_points
 from frontend.types import Features, Matches
 
-sys.path.insert(0, os.path.dirname(__file__))
-from planar_scene import forest_like_scene, small_camera, trajectory
+from forestslam.testing.planar_scene import forest_like_scene, small_camera, trajectory
 
 K = np.array([[200.0, 0, 120.0], [0, 200.0, 75.0], [0, 0, 1]])
 

@@ -3,15 +3,12 @@ sub-pixel lookup at keypoints, and keypoint stereo along rectified rows."""
 
 from __future__ import annotations
 
-import os
-import sys
 
 import cv2
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
-from planar_scene import Plane, PlanarScene, forest_like_scene, noise_texture, small_camera  # noqa: E402
+from forestslam.testing.planar_scene import Plane, PlanarScene, forest_like_scene, noise_texture, small_camera
 
 from frontend.config import FeaturesConfig, StereoConfig
 from frontend.geometry import project

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import sys
 
 import cv2
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
-from planar_scene import forest_like_scene, small_camera, trajectory  # noqa: E402
+from forestslam.testing.planar_scene import forest_like_scene, small_camera, trajectory
 
 from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
 from frontend.geometry import fundamental_from_pose, inv_T, pose_error, project, transform_points

@@ -92,7 +92,7 @@ def main() -> None:
         os.environ.setdefault(var, str(args.threads))
 
     from backend.config import BackendConfig
-    from backend.simulate import long_sequence
+    from forestslam.testing.backend_scenes import long_sequence
     from frontend.geometry import pose_error
 
     rng = np.random.default_rng(args.seed)

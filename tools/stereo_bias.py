@@ -9,7 +9,6 @@ a pixel at short range becomes a scale error of a few tenths of a percent in the
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import cv2
@@ -23,8 +22,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     a = ap.parse_args()
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from planar_scene import forest_like_scene, small_camera
+    from forestslam.testing.planar_scene import forest_like_scene, small_camera
 
     from forestslam.datasets.calibration import PinholeCamera, StereoCalibration
     from forestslam.datasets.synth.world import ForestWorld, default_calibration
