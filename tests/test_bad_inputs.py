@@ -292,46 +292,30 @@ def test_out_inside_a_read_only_folder(tmp_path, capsys, monkeypatch):
 
 
 # --- row 13: SIGINT ---------------------------------------------------------------------------
-def _interrupt_run(bag: Path, out: Path) -> tuple[subprocess.Popen, str, Path | None]:
-    """Start `run` in a child process (at a lower priority, so that on a busy machine this process
-    sees its log before the short run is over) and send it SIGINT once its run.log names the
-    sequence; returns the child, its stderr and the run.log that was seen."""
+def test_sigint_leaves_no_complete_looking_output(synth, tmp_path):
+    bag = copy_seq(synth, tmp_path)
+    out = tmp_path / "out"
+    # the child gets the default SIGINT disposition, as under a terminal: a process started in the
+    # background by a shell script inherits SIGINT ignored, and Python then never interrupts
     p = subprocess.Popen([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(bag), "--out", str(out), *FAST],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(10))
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     log = None
     while time.time() < deadline and p.poll() is None:
-        logs = list(out.parent.glob(f".{out.name}.partial-*/run.log"))
+        logs = list(tmp_path.glob(".out.partial-*/run.log"))
         if logs and "sequence" in logs[0].read_text():
             log = logs[0]
             break
-        time.sleep(0.02)
+        time.sleep(0.05)
+    assert log is not None, "the run never started"
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
-    return p, err, log
-
-
-def test_sigint_leaves_no_complete_looking_output(synth, tmp_path):
-    """SIGINT while the run is going: exit 130, one line, the interruption in run.log, no --out and
-    nothing complete-looking in the partial folder. A run that was already over when the signal
-    came (a loaded machine) is tried again, at most three times; it must then be complete."""
-    bag = copy_seq(synth, tmp_path)
-    interrupted = 0
-    for attempt in range(3):
-        out = tmp_path / f"out{attempt}"
-        p, err, log = _interrupt_run(bag, out)
-        assert log is not None, "the run never started"
-        if p.returncode == 0:                          # finished before the signal: a complete run
-            assert is_complete(out), err
-            continue
-        assert p.returncode == 130, err
-        assert "Traceback" not in err and "interrupted" in err
-        assert not out.exists()
-        assert "run interrupted" in log.read_text()
-        assert not (log.parent / "metrics.json").exists() and not (log.parent / MARKER).exists()
-        interrupted += 1
-        break
-    assert interrupted == 1, "no attempt was interrupted mid-run"
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    assert not out.exists()
+    assert "run interrupted" in log.read_text()
+    assert not (log.parent / "metrics.json").exists() and not (log.parent / MARKER).exists()
 
 
 # --- rows 14-15: eval -------------------------------------------------------------------------
