@@ -29,7 +29,6 @@ class BackendConfig(BaseModel):
     # re-run LM after outlier removal only if a removed error exceeded this (px, not sigmas); 0 = always
     reoptimize_error_px: float = Field(7.0, ge=0)
     fixed_sigma: float = Field(1e-6, gt=0)      # prior sigma (rad, m) that holds fixed keyframes / the gauge
-    solver: Literal["lm"] = "lm"                # measured against iSAM2 in tools/bench_backend.py
     min_landmark_depth_m: float = 0.1
     max_landmark_depth_m: float = 40.0
     # --- global optimisation (pose graph over all keyframes + loops) ---

@@ -25,13 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="show the traceback of an error (default: one line)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            mod = importlib.import_module(f"forestslam.commands.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"forestslam.commands.{name}":
-                continue  # command not built yet
-            raise
-        mod.add_parser(sub)
+        importlib.import_module(f"forestslam.commands.{name}").add_parser(sub)
     return p
 
 

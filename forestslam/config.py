@@ -162,7 +162,6 @@ class Config(_Strict):
     name: str = "forest-slam"
     mode: Literal["stereo", "mono"] = "stereo"
     device: str = "auto"
-    seed: int = 0
     calibration: CalibrationConfig | None = None
     dataset: DatasetConfig = Field(default_factory=DatasetConfig)
     features: FeaturesConfig = Field(default_factory=FeaturesConfig)
