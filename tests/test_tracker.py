@@ -13,7 +13,7 @@ from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
 from frontend.geometry import fundamental_from_pose, inv_T, pose_error, project, transform_points
 from frontend.mono import MonoTracker
 from frontend.pnp import reprojection_errors
-from frontend.tracker import Tracker, _sampson_px, flow_track, refine_tracks
+from frontend.tracker import Tracker, _sampson_px, flow_track, refine_tracks, scale_motion
 from frontend.types import StereoFrame
 
 CAM = small_camera()
@@ -144,6 +144,28 @@ def test_a_black_frame_is_flagged_and_bridged_not_chained(sequence):
     assert pose_error(gt[8], r.T_w_c)[0] < 0.05
     assert all(x.status == "ok" for x in results[9:])
     assert pose_error(gt[-1], results[-1].T_w_c)[0] < 0.06
+
+
+@pytest.mark.parametrize("between", ["flow", "match"])
+def test_a_stamp_gap_scales_the_motion_model(sequence, between):
+    """Frames 6-8 missing from the stream (a 0.4 s gap in the stamps) and frame 9 black: the frame
+    after the gap is bridged by the constant-velocity model over the whole gap (four periods),
+    not over one frame period, and tracking goes on after it."""
+    frames, gt = sequence
+    frames = list(frames)
+    frames[9] = _black(frames[9])
+    stream = frames[:6] + frames[9:]
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(between_keyframes=between))
+    results = {r.index: r for r in _run(tr, stream)}
+    r = results[9]
+    assert r.status == "bridged" and tr.stats["bridged"] == 1
+    # the truth's own constant-velocity extrapolation from frames 4-5, over the gap and over one period
+    step = inv_T(gt[4]) @ gt[5]
+    over_gap, over_one = gt[5] @ scale_motion(step, 4.0), gt[5] @ step
+    assert pose_error(over_gap, r.T_w_c)[0] < 0.03
+    assert pose_error(over_one, r.T_w_c)[0] > 0.3
+    assert all(results[i].status == "ok" for i in range(10, N))
+    assert pose_error(gt[N - 1], results[N - 1].T_w_c)[0] < 0.06
 
 
 def test_long_outage_renews_the_keyframe_at_the_motion_model_pose(sequence):
