@@ -194,16 +194,18 @@ def _format_validation_error(err: ValidationError, source: str, prefix: str = ""
     return f"invalid config {source}: " + "; ".join(parts)
 
 
-def read_yaml(path: str | os.PathLike) -> dict[str, Any]:
+def read_yaml(path: str | os.PathLike, what: str = "config", error: type[Exception] = ConfigError) -> dict[str, Any]:
+    """The YAML mapping in `path`; a missing file, bad YAML or another top level raises `error`
+    with a message that names the file as `what` ("config", "calibration")."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"config file not found: {p}")
+        raise error(f"{what} file not found: {p}")
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as e:
-        raise ConfigError(f"config {p} is not valid YAML: {e}") from e
+        raise error(f"{what} {p} is not valid YAML: {e}") from e
     if not isinstance(data, dict):
-        raise ConfigError(f"config {p}: top level must be a mapping, got {type(data).__name__}")
+        raise error(f"{what} {p}: top level must be a mapping, got {type(data).__name__}")
     return data
 
 

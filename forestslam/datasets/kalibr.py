@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from forestslam.config import CalibrationConfig, CameraConfig, check_rigid, load_calibration_dict
+from forestslam.config import CalibrationConfig, CameraConfig, check_rigid, load_calibration_dict, read_yaml
 from forestslam.errors import UserError
 from frontend.geometry import inv_T, rotation_angle_deg
 
@@ -29,15 +29,7 @@ _SUPPORTED_DISTORTION = {"radtan", "none"}
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise UserError(f"calibration file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise UserError(f"calibration {path} is not valid YAML: {e}") from None
-    if not isinstance(data, dict):
-        raise UserError(f"calibration {path}: top level must be a mapping, got {type(data).__name__}")
-    return data
+    return read_yaml(path, "calibration", UserError)
 
 
 def is_camchain(data: Any) -> bool:
