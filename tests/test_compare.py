@@ -98,6 +98,17 @@ def test_run_folder_trajectories_are_added(files, capsys):
     assert "forestslam-slam" not in md
 
 
+def test_a_run_folder_of_an_older_version_still_compares(files, capsys):
+    """Its config.yaml holds keys this version no longer has: only its calibration is read."""
+    run = files / "old_run"
+    run.mkdir()
+    gt = Trajectory.read_tum(files / "gt.tum")
+    Trajectory(gt.stamps, gt.poses, "body").write_tum(run / "trajectory_odometry.tum")
+    (run / "config.yaml").write_text("name: synthetic\nseed: 0\nbackend:\n  solver: lm\ncalibration: null\n")
+    assert main(["compare", "--gt", str(files / "gt.tum"), "--run", str(run)]) == 0
+    assert float(_row(capsys.readouterr().out, "forestslam-odometry")[3]) == 0.0
+
+
 def test_an_earlier_comparison_is_refused_without_overwrite(files, capsys):
     args = ["compare", "--gt", str(files / "gt.tum"), "--est", f"c={files / 'copy.tum'}", "--out", str(files / "o")]
     assert main(args) == 0

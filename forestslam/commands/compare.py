@@ -124,16 +124,35 @@ def _segment(arg: str, gt) -> float:
     return seg
 
 
+def _run_calibration(cfg_file: Path):
+    """The calibration a run folder's config.yaml records (None: the run read it beside the bag).
+    Only that section is validated, so a folder written by an older version, whose config has
+    keys this version no longer knows, still compares."""
+    from pydantic import ValidationError
+
+    from forestslam.config import CalibrationConfig, read_yaml
+    from forestslam.errors import UserError
+
+    if not cfg_file.is_file():
+        return None
+    cal = read_yaml(cfg_file, "config", UserError).get("calibration")
+    if cal is None:
+        return None
+    try:
+        return CalibrationConfig.model_validate(cal)
+    except ValidationError as e:
+        raise UserError(f"{cfg_file}: calibration: {e.errors()[0]['msg']}") from None
+
+
 def _add_run_trajectories(run_dir: Path, gt, ests: dict) -> None:
     """A run folder's trajectories (forestslam-odometry/ba/slam), in the ground truth's frame."""
     from forestslam.commands.eval import in_gt_frame
-    from forestslam.config import load_config
     from forestslam.errors import UserError
     from forestslam.datasets.trajectory import Trajectory
 
     if not run_dir.is_dir():
         raise UserError(f"--run: run folder not found: {run_dir}")
-    cal = load_config(run_dir / "config.yaml").calibration if (run_dir / "config.yaml").is_file() else None
+    cal = _run_calibration(run_dir / "config.yaml")
     found = 0
     for key, fname in RUN_TRAJECTORIES.items():
         f = run_dir / fname
