@@ -157,7 +157,6 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
     transform into the scan's world is the SE(3) alignment of that trajectory to the ground truth
     (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>).
     Completeness counts the scan points the keyframe cameras could see within the map's range."""
-    import open3d as o3d
     from mapping.cloud import effective_max_depth
     from mapping.evaluate import evaluate_map, error_image
 

@@ -1,7 +1,5 @@
 """`forest-slam compare`: other systems' files (TUM, KITTI, EuRoC) and a run folder in one table and page."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 

@@ -5,7 +5,6 @@ option rerun is not imported."""
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from forestslam.cli import main

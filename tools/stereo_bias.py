@@ -9,7 +9,6 @@ a pixel at short range becomes a scale error of a few tenths of a percent in the
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import cv2
 import numpy as np

@@ -45,19 +45,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _read_stamps(path: Path):
     import numpy as np
 
+    from forestslam.datasets.trajectory import read_stamp_lines
     from forestslam.errors import UserError
 
     if not path.is_file():
         raise UserError(f"--stamps: file not found: {path}")
-    vals = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        try:
-            vals.append(float(s.split()[0]))
-        except ValueError:
-            raise UserError(f"{path}:{n}: not a stamp in seconds: {s!r}") from None
+    vals = read_stamp_lines(path, UserError)
     if not vals:
         raise UserError(f"{path}: no stamps")
     return np.array(vals)

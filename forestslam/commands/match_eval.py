@@ -49,11 +49,9 @@ def run(args: argparse.Namespace) -> int:
     from forestslam.datasets.calibration import StereoCalibration
     from forestslam.config import load_config
     from forestslam.errors import UserError
-    from forestslam.evaluation.matching import average, evaluate_sequence
     from forestslam.runfolder import check_output_folder, output_folder
     from forestslam.datasets.sequence import load_calibration_file, open_sequence
     from frontend.features import create_frontend
-    from frontend.io import write_text_atomic
 
     overrides = list(args.set or [])
     if args.features:

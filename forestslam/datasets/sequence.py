@@ -36,7 +36,7 @@ from forestslam.datasets.bagio import (
 from forestslam.datasets.calibration import StereoCalibration
 from forestslam.config import DatasetConfig
 from forestslam.errors import UserError
-from forestslam.datasets.trajectory import Trajectory, TrajectoryError
+from forestslam.datasets.trajectory import Trajectory, TrajectoryError, read_stamp_lines
 from frontend.geometry import inv_T
 from frontend.types import StereoFrame
 
@@ -837,15 +837,7 @@ class FolderSequence(Sequence):
         times_p = path / "times.txt"
         if not times_p.is_file():
             raise SequenceError(f"{path}: times.txt is missing (one image stamp in seconds per line)")
-        stamps = []
-        for n, line in enumerate(times_p.read_text().splitlines(), 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            try:
-                stamps.append(float(s.replace(",", " ").split()[0]))
-            except ValueError:
-                raise SequenceError(f"{times_p}:{n}: not a stamp in seconds: {s!r}") from None
+        stamps = read_stamp_lines(times_p, SequenceError, commas=True)
         self.stats = {"n_left": len(lefts), "n_right": len(rights), "unpaired_left": 0, "unpaired_right": 0,
                       "duplicates": 0, "dropped": 0}
         if not lefts:

@@ -27,6 +27,22 @@ TUM_COLUMNS = ("t", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 QUAT_NORM_TOL = 1e-3
 
 
+def read_stamp_lines(path: Path, error: type[Exception], commas: bool = False) -> list[float]:
+    """The first number of each line of a stamp file, in seconds (blank and `#` lines skipped;
+    with `commas` a comma also separates fields); a line that does not start with a number raises
+    `error` naming `file:line`."""
+    stamps = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        try:
+            stamps.append(float((s.replace(",", " ") if commas else s).split()[0]))
+        except ValueError:
+            raise error(f"{path}:{n}: not a stamp in seconds: {s!r}") from None
+    return stamps
+
+
 @dataclass
 class Trajectory:
     stamps: np.ndarray                 # (N,) seconds, increasing
