@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from forestslam.errors import user_error_types
+    from forestslam.errors import caused_by_interrupt, user_error_types
 
     try:
         return int(args.func(args) or 0)
@@ -52,7 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"forest-slam {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Exception) as e:   # Ctrl-C, also when an extension re-raised it as its own error
+        if not caused_by_interrupt(e):
+            raise
         if args.debug:
             traceback.print_exc()
         print(f"forest-slam {args.command}: interrupted; no output folder was completed", file=sys.stderr)

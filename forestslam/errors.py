@@ -18,3 +18,15 @@ def user_error_types() -> tuple[type[BaseException], ...]:
 
     return (UserError, ConfigError, CalibrationError, TrajectoryError, WeightsError, FeatureFrontendError,
             MapFileError)
+
+
+def caused_by_interrupt(exc: BaseException) -> bool:
+    """True when a KeyboardInterrupt is in the chain of causes of `exc`: a C extension interrupted
+    while it loads (pybind11's "ImportError: initialization failed") re-raises Ctrl-C that way."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from forestslam.datasets.calibration import StereoCalibration
 from forestslam.config import Config, dump_config
-from forestslam.errors import UserError
+from forestslam.errors import UserError, caused_by_interrupt
 from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import inv_T
 from forestslam import outputs
@@ -191,7 +191,11 @@ def _run_logged(cfg: Config, seq, fe, bag: Path, folder: Path, progress: bool, o
         except UserError as e:
             log.error("run failed: %s", e)
             raise
-        except Exception:
+        except Exception as e:
+            if caused_by_interrupt(e):
+                log.error("run interrupted (SIGINT while %s); %s was not written, the partial outputs in %s are "
+                          "incomplete", type(e).__name__, out, folder)
+                raise KeyboardInterrupt from e
             log.exception("run failed")
             raise
 

@@ -318,6 +318,28 @@ def test_sigint_leaves_no_complete_looking_output(synth, tmp_path):
     assert not (log.parent / "metrics.json").exists() and not (log.parent / MARKER).exists()
 
 
+def test_ctrl_c_while_an_extension_loads_is_an_interruption(synth, tmp_path, capsys, monkeypatch):
+    """Ctrl-C during `import gtsam` reaches Python as pybind11's ImportError("initialization
+    failed") raised from the KeyboardInterrupt: still exit 130 and one line, logged, no --out."""
+    import forestslam.pipeline as pipeline
+
+    def interrupted_import(*a, **k):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise ImportError("initialization failed") from e
+
+    monkeypatch.setattr(pipeline, "build_stages", interrupted_import)
+    bag = copy_seq(synth, tmp_path)
+    out = tmp_path / "out"
+    code, _, err = cli(capsys, "run", "--bag", bag, "--out", out, *FAST)
+    assert code == 130 and "Traceback" not in err
+    assert err.strip().splitlines()[-1] == "forest-slam run: interrupted; no output folder was completed"
+    assert not out.exists()
+    logs = list(tmp_path.glob(".out.partial-*/run.log"))
+    assert len(logs) == 1 and "run interrupted (SIGINT while ImportError)" in logs[0].read_text()
+
+
 # --- rows 14-15: eval -------------------------------------------------------------------------
 def tum_rows(n: int = 30) -> list[list[float]]:
     return [[1.0 + 0.1 * k, 0.1 * k, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] for k in range(n)]
