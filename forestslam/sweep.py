@@ -343,35 +343,63 @@ def _mean(vals: Sequence[float | None]) -> float | None:
 
 
 def ablation_tables(results: Sequence[SweepResult], *, features: Sequence[str], blurs: Sequence[int],
-                    trajectory: str = "odometry") -> tuple[str, dict[str, Any]]:
-    """The original's Table 5.4 layout per bag (rows: features, columns: blur kernel K, cells:
-    median RPE %), then the same for ATE RMSE; the published 1018-00 rows beside ours when the bag
-    is that sequence; the mean over bags when there are several. Tasks carry params bag/features/blur.
+                    trajectories: Sequence[str] = TRAJECTORY_ORDER) -> tuple[str, dict[str, Any]]:
+    """The original's Table 5.4 layout per bag and trajectory (rows: features, columns: blur kernel
+    K, cells: median RPE %), then the same for ATE RMSE; the published 1018-00 rows beside ours when
+    the bag is that sequence; the mean over bags when there are several; last, the whole system in
+    one ATE table (cells: odometry / BA only / full SLAM). Tasks carry params bag/features/blur.
+    Trajectories that no run wrote (e.g. BA with the back end off) are left out.
 
-    Returns (markdown, data) with data[metric][bag][features][K] = value or None."""
-    from forestslam.evaluation import published
-
+    Returns (markdown, data) with data[metric][trajectory][bag][features][K] = value or None."""
     by_key = {(r.params.get("bag"), r.params.get("features"), int(r.params.get("blur", 0))): r for r in results}
     bags = list(dict.fromkeys(r.params.get("bag") for r in results))
-    trajs = _trajectory_names(results)
-    traj = trajectory if trajectory in trajs or not trajs else trajs[0]
+    found = _trajectory_names(results)
+    trajs = [t for t in trajectories if t in found] or found[:1] or ["odometry"]
     cols = ["features"] + [f"K={k}" for k in blurs]
     md: list[str] = []
-    data: dict[str, Any] = {"trajectory": traj, "rpe_median_pct": {}, "ate_rmse_m": {}}
+    data: dict[str, Any] = {"trajectories": trajs, "rpe_median_pct": {}, "ate_rmse_m": {}}
     for key, title in (("rpe_median_pct", "median RPE %"), ("ate_rmse_m", "ATE RMSE m")):
-        for bag in bags:
-            rows = [[f] + [_cell(by_key.get((bag, f, k)), traj, key) for k in blurs] for f in features]
-            data[key][bag] = {f: {k: _value(by_key.get((bag, f, k)), traj, key) for k in blurs} for f in features}
-            seq = published.match_sequence(bag)
-            if key == "rpe_median_pct" and seq == published.ABLATION_SEQUENCE:
-                for f, vals in published.ABLATION_RPE_MEDIAN_PCT.items():
-                    rows.append([f"{f} (published, {seq})"] + [f"{vals[k]:.3f}" if k in vals else "" for k in blurs])
-            md.append(f"{title} by motion-blur kernel size K ({traj} trajectory) on {bag}\n\n" + _md(cols, rows))
-        if len(bags) > 1:
-            rows = [[f] + [("—" if (m := _mean([data[key][b][f][k] for b in bags])) is None else f"{m:.3f}")
-                           for k in blurs] for f in features]
-            md.append(f"{title} by K, mean over {len(bags)} bags\n\n" + _md(cols, rows))
+        for traj in trajs:
+            vals = {b: {f: {k: _value(by_key.get((b, f, k)), traj, key) for k in blurs} for f in features}
+                    for b in bags}
+            data[key][traj] = vals
+            for bag in bags:
+                rows = [[f] + [_cell(by_key.get((bag, f, k)), traj, key) for k in blurs] for f in features]
+                rows += _published_ablation_rows(bag, blurs) if key == "rpe_median_pct" and traj == "odometry" else []
+                md.append(f"{title} by motion-blur kernel size K ({traj} trajectory) on {bag}\n\n" + _md(cols, rows))
+            if len(bags) > 1:
+                rows = [[f] + [_fmt(_mean([vals[b][f][k] for b in bags])) for k in blurs] for f in features]
+                md.append(f"{title} by K ({traj} trajectory), mean over {len(bags)} bags\n\n" + _md(cols, rows))
+    if len(trajs) > 1:
+        md.append(_whole_system_table(data["ate_rmse_m"], trajs, bags, features, blurs))
     return "\n".join(md), data
+
+
+def _fmt(v: float | None) -> str:
+    return "—" if v is None else f"{v:.3f}"
+
+
+def _published_ablation_rows(bag: str, blurs: Sequence[int]) -> list[list[str]]:
+    from forestslam.evaluation import published
+
+    seq = published.match_sequence(bag)
+    if seq != published.ABLATION_SEQUENCE:
+        return []
+    return [[f"{f} (published, {seq})"] + [f"{vals[k]:.3f}" if k in vals else "" for k in blurs]
+            for f, vals in published.ABLATION_RPE_MEDIAN_PCT.items()]
+
+
+def _whole_system_table(ate: Mapping[str, Any], trajs: Sequence[str], bags: Sequence[str],
+                        features: Sequence[str], blurs: Sequence[int]) -> str:
+    """One row per (bag, features), cells 'odometry / BA / SLAM' ATE RMSE (m, 4 decimals) per K."""
+    rows = []
+    for bag in bags:
+        for f in features:
+            cells = [" / ".join("—" if (v := ate[t][bag][f][k]) is None else f"{v:.4f}" for t in trajs)
+                     for k in blurs]
+            rows.append([bag, f] + cells)
+    return (f"ATE RMSE m of the whole system ({' / '.join(trajs)}) by K\n\n"
+            + _md(["sequence", "features"] + [f"K={k}" for k in blurs], rows))
 
 
 def leaderboard_tables(results: Sequence[SweepResult]) -> tuple[str, dict[str, Any]]:

@@ -83,25 +83,34 @@ def test_task_names_must_be_unique(tmp_path: Path):
 _DRIFT = {"orb+bf": 0.004, "aliked+lightglue": 0.0005}
 
 
-def _fake_run_sequence(cfg, bag, out, *, progress=False, atomic=True):
-    """A pipeline stand-in: drift grows with blur, faster for ORB; SuperPoint+SuperGlue has no weights."""
+def _fake_run_sequence(cfg, bag, out, *, progress=False, atomic=True, shares=None):
+    """A pipeline stand-in: drift grows with blur, faster for ORB; SuperPoint+SuperGlue has no weights.
+    `shares`: trajectory name -> its share of the drift (default: the odometry alone)."""
     from forestslam.errors import UserError
 
     if cfg.features.name == "superpoint+superglue":
         raise UserError("SuperPoint weights not found in /nowhere/superpoint_v1.pth")
     gt = _line(300, 0.1, 1.0)
-    k = 1.0 + _DRIFT[cfg.features.name] * (1 + cfg.degradation.blur_kernel) * (2 if "loop" in str(bag) else 1)
-    est = _line(300, 0.1 * k, 1.0)
-    m = evaluate(est, gt, segment_m=5.0, name="odometry")
+    trajs = {}
+    for name, share in (shares or {"odometry": 1.0}).items():
+        k = 1.0 + share * _DRIFT[cfg.features.name] * (1 + cfg.degradation.blur_kernel) * (2 if "loop" in str(bag) else 1)
+        trajs[name] = evaluate(_line(300, 0.1 * k, 1.0), gt, segment_m=5.0, name=name).to_dict()
     Path(out).mkdir(parents=True, exist_ok=True)
-    return {"sequence": str(bag), "rpe_segment_m": 5.0, "trajectories": {"odometry": m.to_dict()}}
+    return {"sequence": str(bag), "rpe_segment_m": 5.0, "trajectories": trajs}
+
+
+_SHARE = {"odometry": 1.0, "ba": 0.5, "slam": 0.25}     # the whole system: BA and SLAM remove drift
+
+
+def _fake_run_whole_system(cfg, bag, out, *, progress=False, atomic=True):
+    return _fake_run_sequence(cfg, bag, out, progress=progress, atomic=atomic, shares=_SHARE)
 
 
 def test_ablate_prints_table_5_4_layout(tmp_path, monkeypatch, capsys):
     import forestslam.pipeline
     from forestslam.cli import main
 
-    monkeypatch.setattr(forestslam.pipeline, "run_sequence", _fake_run_sequence)
+    monkeypatch.setattr(forestslam.pipeline, "run_sequence", _fake_run_whole_system)
     bag = tmp_path / "BotanicGarden_1018-00.bag"
     bag.write_bytes(b"")
     rc = main(["ablate", "--bag", str(bag), "--features", "orb+bf,superpoint+superglue,aliked+lightglue",
@@ -122,6 +131,18 @@ def test_ablate_prints_table_5_4_layout(tmp_path, monkeypatch, capsys):
     assert "FAILED BotanicGarden_1018-00/superpoint+superglue/K0: UserError: SuperPoint weights" in out
     assert (tmp_path / "abl" / "BotanicGarden_1018-00" / "orb+bf" / "blur20" / "task.log").is_file()
     assert (tmp_path / "abl" / "ablation.md").is_file() and (tmp_path / "abl" / "ablation.json").is_file()
+    # the whole system: BA-only and full-SLAM tables, and one table with all three ATEs per cell
+    assert "median RPE % by motion-blur kernel size K (ba trajectory)" in out
+    assert "ATE RMSE m by motion-blur kernel size K (slam trajectory)" in out
+    j = lines.index("| sequence | features | K=0 | K=10 | K=20 |")
+    row = lines[j + 4].strip("| ").split(" | ")
+    assert row[:2] == ["BotanicGarden_1018-00", "aliked+lightglue"]
+    gt = _line(300, 0.1, 1.0)
+    for cell, b in zip(row[2:], (0, 10, 20)):
+        want = [evaluate(_line(300, 0.1 * (1 + s * 0.0005 * (1 + b)), 1.0), gt, segment_m=5.0).ate_rmse_m
+                for s in _SHARE.values()]
+        assert [float(x) for x in cell.split(" / ")] == pytest.approx(want, abs=6e-5)
+    assert lines[j + 3].endswith("| — / — / — | — / — / — | — / — / — |")     # superpoint+superglue failed
 
 
 def test_leaderboard_puts_published_rows_beside_real_sequences(tmp_path, monkeypatch, capsys):

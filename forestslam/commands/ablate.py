@@ -28,8 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bags", type=Path, nargs="+", default=[], help="more sequences")
     p.add_argument("--features", default=DEFAULT_FEATURES, help=f"comma list (default {DEFAULT_FEATURES})")
     p.add_argument("--blur", default="0,10,20", help="comma list of motion-blur kernel sizes (default 0,10,20)")
-    p.add_argument("--trajectory", default="odometry",
-                   help="trajectory in the table: odometry (the original system, default), ba or slam")
+    p.add_argument("--trajectory", default="odometry,ba,slam",
+                   help="comma list of trajectories in the tables: odometry (the original system), ba (BA only), "
+                        "slam (with loop closure); default all three, then one whole-system ATE table")
     p.add_argument("--no-match-pictures", action="store_true", help="skip match pictures at the worst blur")
     add_sweep_args(p)
     p.set_defaults(func=run)
@@ -69,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
     if any(k < 0 for k in blurs):
         raise UserError(f"--blur kernel sizes must be >= 0, got {blurs}")
     base = load_config(args.config, args.set).model_dump(mode="json")
+    trajectories = _split(args.trajectory, "trajectory")
+    if unknown := [t for t in trajectories if t not in ("odometry", "ba", "slam")]:
+        raise UserError(f"--trajectory: unknown {', '.join(unknown)} (choose from odometry, ba, slam)")
     worst = max(blurs)
     check_output_folder(args.out, args.overwrite)
     with output_folder(args.out, args.overwrite, "ablate") as tmp:
@@ -83,5 +87,5 @@ def run(args: argparse.Namespace) -> int:
                                            kwargs={"match_pictures": k == worst and not args.no_match_pictures}))
         results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
         results = relocate_results(results, tmp, args.out)
-        md, data = ablation_tables(results, features=features, blurs=blurs, trajectory=args.trajectory)
+        md, data = ablation_tables(results, features=features, blurs=blurs, trajectories=trajectories)
         return write_study(tmp, "ablation", md, data, results, shown=args.out)
