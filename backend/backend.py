@@ -72,6 +72,7 @@ class Backend:
         self._poses[kf.id] = init
         self._odometry[kf.id] = T_fe.copy()
         self._order.append(kf.id)
+        self.models.set_keyframe_blur(kf.id, None if kf.blur is None else kf.blur.horizontal_px)
 
         stats.n_reobserved, stats.n_new_landmarks = self._associate(kf)
         window = self._order[-self.cfg.window_size:]
@@ -208,6 +209,7 @@ class Backend:
             "culled_landmarks": int(sum(s.n_culled for s in self.stats)),
             "odometry_between_factors": len(self._betweens),
             "local_ba_failures": int(sum(not s.ok for s in self.stats)),
+            "blurred_keyframes": self.models.n_blurred_keyframes,
             "local_ba_ms": summary([s.time_ms for s in self.stats]),
             "global_opt_ms": float(sum(self._global_ms)),
             "global_optimisations": len(self._global_ms),

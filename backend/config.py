@@ -15,6 +15,10 @@ class BackendConfig(BaseModel):
     window_size: int = Field(10, ge=2)          # local BA: last N keyframes
     # stereo observation noise (px), near the anchored observations' errors: best BA on loop800 (docs/experiments.md)
     pixel_sigma: float = Field(0.25, gt=0)
+    # Row blur smears disparities at depth edges (a path too short under blur): a keyframe reading blur K along
+    # the rows gets uR sigma hypot(pixel_sigma, blur_disparity_sigma * (K - sharp_blur_px)) (docs/experiments.md)
+    blur_disparity_sigma: float = Field(0.4, ge=0)   # px per px of blur; 0 = off (the sharp-image model everywhere)
+    sharp_blur_px: float = Field(2.0, ge=0)          # sharp forest images read up to this along the rows
     # Huber kernel on stereo/projection factors (sigmas): low, so skewed error tails do not shorten the path
     huber_k: float = Field(0.5, gt=0)
     chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %

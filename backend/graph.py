@@ -9,7 +9,7 @@ our T_w_c matrices go in and out unchanged. Pose3 tangent vectors are (rx, ry, r
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import gtsam
@@ -52,8 +52,10 @@ class FactorModels:
         self.camera = camera
         self.K_stereo = gtsam.Cal3_S2Stereo(camera.fx, camera.fy, 0.0, camera.cx, camera.cy, camera.baseline)
         self.K_mono = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
-        huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
+        huber = self._huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k)
         self.stereo = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.pixel_sigma))
+        self._stereo_kf: dict[int, gtsam.noiseModel.Base] = {}   # keyframes whose blur loosens uR
+        self._right_sigma: dict[int, float] = {}
         self.mono = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma))
         self.fixed = gtsam.noiseModel.Isotropic.Sigma(6, cfg.fixed_sigma)
         self.odometry = gtsam.noiseModel.Diagonal.Sigmas(
@@ -69,10 +71,31 @@ class FactorModels:
                else gtsam.noiseModel.mEstimator.Huber.Create(k))
         return gtsam.noiseModel.Robust.Create(est, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, float)))
 
+    def set_keyframe_blur(self, kf_id: int, horizontal_blur_px: float | None) -> None:
+        """Stereo observations of keyframe `kf_id` get the right-image sigma its row blur calls for."""
+        cfg = self.cfg
+        excess = max(0.0, (horizontal_blur_px or 0.0) - cfg.sharp_blur_px) * cfg.blur_disparity_sigma
+        if excess <= 0.0:
+            return
+        s_r = float(np.hypot(cfg.pixel_sigma, excess))
+        self._right_sigma[kf_id] = s_r
+        self._stereo_kf[kf_id] = gtsam.noiseModel.Robust.Create(
+            self._huber, gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.pixel_sigma, s_r, cfg.pixel_sigma])))
+
+    @property
+    def n_blurred_keyframes(self) -> int:
+        """Keyframes whose stereo observations got a looser right-image sigma for their blur."""
+        return len(self._right_sigma)
+
+    def right_sigma(self, kf_id: int) -> float:
+        """Sigma (px) of the right-image coordinate uR of keyframe `kf_id`'s stereo observations."""
+        return self._right_sigma.get(kf_id, self.cfg.pixel_sigma)
+
     def observation_factor(self, obs, lm: int):
         """GenericStereoFactor3D for a stereo observation, GenericProjectionFactorCal3_S2 otherwise."""
         if obs.is_stereo:
-            return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(obs.uL, obs.uR, obs.v), self.stereo,
+            return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(obs.uL, obs.uR, obs.v),
+                                               self._stereo_kf.get(obs.kf_id, self.stereo),
                                                X(obs.kf_id), L(lm), self.K_stereo)
         return gtsam.GenericProjectionFactorCal3_S2(np.array([obs.uL, obs.v]), self.mono,
                                                     X(obs.kf_id), L(lm), self.K_mono)
@@ -141,9 +164,11 @@ def run_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iteratio
 
 
 def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[int, np.ndarray],
-                     obs: list[tuple[int, int]], camera: StereoCamera, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+                     obs: list[tuple[int, int]], camera: StereoCamera, sigma: float,
+                     right_sigma: Callable[[int], float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Squared whitened reprojection error (non-robust) of each (landmark, kf) observation, and
-    whether it is a stereo observation. A point at or behind the camera gets chi2 = inf."""
+    whether it is a stereo observation; `right_sigma(kf)` the sigma of uR (default `sigma`). A point
+    at or behind the camera gets chi2 = inf."""
     n = len(obs)
     if n == 0:
         return np.zeros(0), np.zeros(0, bool)
@@ -165,7 +190,9 @@ def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[
         v = camera.fy * p_c[:, 1] / z + camera.cy
         uR = uL - camera.fx * camera.baseline / z
     stereo = ~np.isnan(meas[:, 1])
-    e = np.stack([uL - meas[:, 0], np.where(stereo, uR - meas[:, 1], 0.0), v - meas[:, 2]], axis=1) / sigma
+    s_r = np.full(n, sigma) if right_sigma is None else np.array([right_sigma(kf) for _, kf in obs])
+    e = np.stack([(uL - meas[:, 0]) / sigma, np.where(stereo, uR - meas[:, 1], 0.0) / s_r,
+                  (v - meas[:, 2]) / sigma], axis=1)
     chi2 = np.sum(e * e, axis=1)
     chi2[~(z > 0)] = np.inf
     return chi2, stereo

@@ -133,7 +133,8 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
             tracks.set_point_w(lm, result.atPoint3(L(lm)))
         # outlier observations: non-robust chi2 of every observation factor in the graph
         points = {lm: tracks.point_w(lm) for lm in lms}
-        chi2, stereo = observation_chi2(tracks, poses, points, prob.obs, models.camera, cfg.pixel_sigma)
+        chi2, stereo = observation_chi2(tracks, poses, points, prob.obs, models.camera, cfg.pixel_sigma,
+                                        models.right_sigma)
         bad = np.where(stereo, chi2 > cfg.chi2_threshold, chi2 > cfg.chi2_threshold_mono)
         for r in np.flatnonzero(bad):
             lm, kf = prob.obs[r]

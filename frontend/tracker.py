@@ -49,6 +49,7 @@ from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
 from frontend.degrade import apply_degradation
 from frontend.geometry import back_project, fundamental_from_pose, inv_T, make_T, rotation_angle_deg
 from frontend.pnp import reprojection_errors, solve_pnp
+from frontend.sharpness import estimate_blur
 from frontend.stereo import StereoMatcher, grey_image as _grey
 from frontend.types import Features, FrameResult, Keyframe, Matches, StereoCamera, StereoFrame, StereoPoints
 
@@ -634,7 +635,8 @@ class Tracker(FrameSkipper):
                       prev_kf_id=None if prev is None else prev.id, matches_prev=matches_prev,
                       T_prev_c=None if T_prev_c is None else T_prev_c.copy(), thumbnail=cur.thumbnail,
                       image_left=None if cur.frame is None else cur.frame.left,
-                      image_right=None if cur.frame is None else cur.frame.right, disparity=disparity)
+                      image_right=None if cur.frame is None else cur.frame.right, disparity=disparity,
+                      blur=None if cur.grey is None else estimate_blur(cur.grey))
         self._next_kf_id += 1
         self.stats["keyframes"] += 1
         if self.cfg.refine_tracks and self.cfg.anchor_refine and cur.grey is not None:

@@ -12,6 +12,20 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class BlurEstimate:
+    """`length_px` of a line blur along `angle_deg` (image x right, y down; 0 = horizontal)."""
+
+    length_px: float = 0.0
+    angle_deg: float = 0.0
+    anisotropy: float = 1.0      # sqrt(lambda_min / lambda_max) of the mean gradient structure tensor
+
+    @property
+    def horizontal_px(self) -> float:
+        """The blur's extent along the image rows, where it smears stereo disparities."""
+        return self.length_px * abs(float(np.cos(np.radians(self.angle_deg))))
+
+
+@dataclass(frozen=True)
 class StereoCamera:
     """A rectified stereo pair: shared pinhole intrinsics, horizontal baseline (metres).
 
@@ -121,6 +135,8 @@ class Keyframe:
     `image_left` / `image_right` (rectified RGB) and `disparity` (the left disparity map, None
     where the tracker computed none) travel with the packet only until MapFusion has made the
     keyframe's cloud from them; it then drops them, so no stage keeps keyframe images.
+    `blur` is the motion blur read from the left image (frontend.sharpness); the back end
+    weighs the keyframe's stereo disparities by it.
     """
 
     id: int
@@ -136,6 +152,7 @@ class Keyframe:
     image_left: np.ndarray | None = None
     image_right: np.ndarray | None = None
     disparity: np.ndarray | None = None
+    blur: BlurEstimate | None = None
 
 
 @dataclass

@@ -111,6 +111,34 @@ def test_local_ba_and_global_optimisation_recover_true_poses_from_perturbed_odom
     assert m["removed_outliers"] == 0 and m["odometry_between_factors"] == 0 and m["keyframes"] == len(poses)
 
 
+def _blurred_disparities(seq, every: int, bias_px: float) -> None:
+    """Every `every`-th keyframe (the first, the gauge, excepted) reads a horizontal blur of 10 px
+    and its disparities are `bias_px` too large (depths too near), as blur smears them at edges."""
+    from frontend.types import BlurEstimate, StereoPoints
+
+    for kf in seq.keyframes[1::every]:
+        st = kf.stereo
+        uv_r = st.uv_right.copy()
+        uv_r[:, 0] -= bias_px
+        kf.stereo = StereoPoints(uv_r, st.points_c, st.valid)
+        kf.blur = BlurEstimate(10.0, 0.0, 0.5)
+
+
+def test_blurred_keyframes_disparities_weigh_less_so_their_bias_does_not_shorten_the_path():
+    rng, poses, pts, fe = _scene(n_kf=16, n_pts=500, seed=3)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.2)
+    _blurred_disparities(seq, every=2, bias_px=1.0)
+    errors = {}
+    for sigma in (0.0, BackendConfig().blur_disparity_sigma):
+        be, stats = _run(seq, BackendConfig(blur_disparity_sigma=sigma), global_opt=False)
+        errors[sigma] = _max_errors(poses, be.keyframe_poses())[0]
+        if sigma:
+            assert be.models.right_sigma(1) == pytest.approx(np.hypot(0.25, sigma * (10.0 - 2.0)))
+            assert be.models.right_sigma(2) == BackendConfig().pixel_sigma      # a sharp keyframe
+    assert errors[0.0] > 0.02                                  # the biased disparities pull the poses
+    assert errors[BackendConfig().blur_disparity_sigma] < 0.5 * errors[0.0]
+
+
 def test_robust_kernel_and_outlier_removal_survive_ten_percent_gross_outliers():
     rng, poses, pts, fe = _scene(seed=1)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, outlier_fraction=0.10)
