@@ -17,6 +17,7 @@ import time
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from backend.config import BackendConfig
 from backend.graph import Between, FactorModels
@@ -24,10 +25,23 @@ from backend.local_ba import LocalBAStats, cull_landmarks, local_bundle_adjustme
 from backend.pose_graph import Loop, full_bundle_adjustment, optimize_pose_graph
 from backend.tracks import Observation, Tracks
 from frontend.geometry import inv_T, transform_points
+from frontend.pnp import pose_information
 from frontend.stats import summary
 from frontend.types import Keyframe, StereoCamera
 
 log = logging.getLogger(__name__)
+
+# chi-square, 6 dof, 99.9 %: beyond it BA and the front end disagree on a keyframe's relative motion
+GUARD_CHI2 = 22.458
+
+
+def disagreement_summary(chi2: dict[int, float]) -> dict:
+    """metrics.json's view of `Backend.odometry_disagreement`: how many links, how many beyond
+    GUARD_CHI2 (and the worst of them), the median."""
+    beyond = sorted((k for k, c in chi2.items() if c > GUARD_CHI2), key=lambda k: -chi2[k])
+    return {"links": len(chi2), "beyond": len(beyond), "chi2_threshold": GUARD_CHI2,
+            "median_chi2": float(np.median(list(chi2.values()))) if chi2 else None,
+            "worst_keyframes": beyond[:10]}
 
 
 class Backend:
@@ -47,6 +61,8 @@ class Backend:
         self._gauge_kf: int | None = None
         self.stats: list[LocalBAStats] = []
         self._global_ms: list[float] = []
+        self._odo_info: dict[int, np.ndarray] = {}        # kf -> information of its front-end link (pose_information)
+        self._last_points: tuple[int, np.ndarray] | None = None   # the last keyframe's stereo points (camera frame)
 
     # --- keyframes -----------------------------------------------------------------------------
     def add_keyframe(self, kf: Keyframe) -> LocalBAStats:
@@ -81,6 +97,8 @@ class Backend:
         local_bundle_adjustment(self.tracks, self._poses, window, self._gauge_kf, list(self._betweens.values()),
                                 self.models, stats)
         stats.n_culled = cull_landmarks(self.tracks, candidates, kf.id)
+        self._store_odometry_information(kf)
+        stats.odometry_chi2 = self._link_chi2(kf.id)
         stats.time_ms = (time.perf_counter() - t0) * 1e3
         self.stats.append(stats)
         log.debug("keyframe %d: %s", kf.id, stats)
@@ -122,6 +140,34 @@ class Backend:
             for r, i in enumerate(new.tolist()):
                 self.tracks.new_landmark(P_w[r], Observation(kf.id, i, uv[i, 0], uv_r[i, 0], uv[i, 1]))
         return n_reobs, len(new)
+
+    def _store_odometry_information(self, kf: Keyframe) -> None:
+        """How well the front end's correspondences pin down its link from the previous keyframe
+        (frontend.pnp.pose_information on the matches it handed over), kept for the guard."""
+        prev, m = self._last_points, kf.matches_prev
+        if prev is not None and prev[0] == kf.prev_kf_id and kf.T_prev_c is not None and m is not None and len(m):
+            uv = np.asarray(kf.features.keypoints_uv, float).reshape(-1, 2)[np.asarray(m.idx1)]
+            info, _ = pose_information(inv_T(np.asarray(kf.T_prev_c, float)), prev[1][np.asarray(m.idx0)], uv,
+                                       self.camera.K, self.camera.fx * self.camera.baseline)
+            if np.any(info):
+                self._odo_info[kf.id] = info
+        st = kf.stereo
+        P = np.asarray(st.points_c, float).reshape(-1, 3).copy()
+        P[~np.asarray(st.valid, bool).reshape(-1)] = np.nan
+        self._last_points = (kf.id, P)
+
+    def odometry_disagreement(self) -> dict[int, float]:
+        """The guard: kf -> squared Mahalanobis distance between the optimised relative motion from
+        its previous keyframe and the front end's, in the front end's own uncertainty (6 dof)."""
+        return {k: self._link_chi2(k) for k in self._odo_info}
+
+    def _link_chi2(self, k: int) -> float:
+        if k not in self._odo_info:
+            return math.nan
+        prev, T_prev_c = self._prev[k]
+        D = inv_T(self._poses[k]) @ self._poses[prev] @ T_prev_c     # T_c_prev(BA) @ T_c_prev(front end)^-1
+        xi = np.concatenate([Rotation.from_matrix(D[:3, :3]).as_rotvec(), D[:3, 3]])
+        return float(xi @ self._odo_info[k] @ xi)
 
     def _ensure_connected(self, window: list[int]) -> int:
         """Add an odometry between factor for each window keyframe that shares fewer than
@@ -210,6 +256,7 @@ class Backend:
             "odometry_between_factors": len(self._betweens),
             "local_ba_failures": int(sum(not s.ok for s in self.stats)),
             "blurred_keyframes": self.models.n_blurred_keyframes,
+            "ba_vs_odometry": disagreement_summary(self.odometry_disagreement()),
             "local_ba_ms": summary([s.time_ms for s in self.stats]),
             "global_opt_ms": float(sum(self._global_ms)),
             "global_optimisations": len(self._global_ms),

@@ -50,6 +50,7 @@ class LocalBAStats:
     iterations: int = 0                 # LM iterations, all passes
     passes: int = 0                     # LM passes (a second one follows the removal of gross outliers)
     ok: bool = True                     # False when LM failed and the estimates were left as they were
+    odometry_chi2: float = float("nan")  # the guard: this keyframe's link after its local BA (Backend.odometry_disagreement)
 
 
 def usable_landmark(tracks: Tracks, lm: int) -> bool:

@@ -384,12 +384,22 @@ def _stage_metrics(cfg: Config, seq, st: Stages, state: RunState, bag: Path, bes
         metrics["backend"] = st.local_mapping.metrics()
         if st.ba_only is not None:
             metrics["backend_ba_only"] = st.ba_only.metrics()
+        _log_disagreement(metrics["backend"]["ba_vs_odometry"])
     if st.loop_closing is not None:
         lm = st.loop_closing.metrics()
         lm["accepted_loops"] = state.loops
         metrics["loop"] = lm
         outputs.write_json(out / "loop_diagnostics.json", st.loop_closing.diagnostics())
     return metrics
+
+
+def _log_disagreement(g: dict[str, Any]) -> None:
+    """run.log: where the optimised trajectory left the front end's beyond its uncertainty."""
+    if g["links"]:
+        log.info("guard: BA and the front end disagree beyond the front end's uncertainty (chi2 > %.1f) on %d of %d "
+                 "keyframe links%s (metrics.json backend.ba_vs_odometry, local_ba.csv odometry_chi2)",
+                 g["chi2_threshold"], g["beyond"], g["links"],
+                 f"; worst keyframes {', '.join(map(str, g['worst_keyframes'][:5]))}" if g["beyond"] else "")
 
 
 def _evaluate_trajectories(cfg: Config, gt: Trajectory, cam_traj: dict[str, Trajectory], st: Stages,

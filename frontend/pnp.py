@@ -41,6 +41,40 @@ def reprojection_errors(T_cur_ref: np.ndarray, points_ref: np.ndarray, uv: np.nd
     return err
 
 
+def pose_information(T_cur_ref: np.ndarray, points_ref: np.ndarray, uv: np.ndarray, K: np.ndarray,
+                     fb: float | None = None, min_sigma_px: float = 0.05) -> tuple[np.ndarray, float]:
+    """How well N correspondences (points in the reference frame, pixels in the current image)
+    pin down T_cur_ref: the 6x6 information matrix of a left perturbation exp(xi) T_cur_ref,
+    xi = (rotation, translation), and the pixel sigma it assumes (the RMS residual, at least
+    `min_sigma_px`). With `fb` (fx * baseline) the points are stereo points whose disparity has
+    that sigma too, so their depth error enters each residual's covariance. Zero information
+    for fewer than four points in front."""
+    P_ref = np.asarray(points_ref, float).reshape(-1, 3)
+    p = P_ref @ T_cur_ref[:3, :3].T + T_cur_ref[:3, 3]
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    ok = np.isfinite(p).all(1) & np.isfinite(uv).all(1) & (p[:, 2] > 1e-6)
+    p, uv, P_ref = p[ok], uv[ok], P_ref[ok]
+    if len(p) < 4:
+        return np.zeros((6, 6)), float("nan")
+    fx, fy = K[0, 0], K[1, 1]
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    res = np.stack([fx * x / z + K[0, 2], fy * y / z + K[1, 2]], 1) - uv
+    sigma = max(float(np.sqrt(np.mean(np.sum(res ** 2, 1)) / 2.0)), min_sigma_px)
+    A = np.zeros((len(p), 2, 3))                          # d pixel / d point (camera frame)
+    A[:, 0, 0], A[:, 0, 2] = fx / z, -fx * x / z ** 2
+    A[:, 1, 1], A[:, 1, 2] = fy / z, -fy * y / z ** 2
+    d_point = np.zeros((len(p), 3, 6))                    # d point / d xi: [-[p]x, I]
+    d_point[:, 0, 1], d_point[:, 0, 2], d_point[:, 1, 0] = z, -y, -z
+    d_point[:, 1, 2], d_point[:, 2, 0], d_point[:, 2, 1] = x, y, -x
+    d_point[:, :, 3:] = np.eye(3)
+    J = np.einsum("nij,njk->nik", A, d_point)             # (N, 2, 6)
+    W = np.broadcast_to(np.eye(2) / sigma ** 2, (len(p), 2, 2))
+    if fb:                                                # depth error: dP = -P * (sigma / d), d = fb / z_ref
+        c = np.einsum("nij,nj->ni", A, p - T_cur_ref[:3, 3]) * (sigma * P_ref[:, 2] / fb)[:, None]
+        W = (np.eye(2) - np.einsum("ni,nj->nij", c, c) / (sigma ** 2 + np.sum(c * c, 1))[:, None, None]) / sigma ** 2
+    return np.einsum("nki,nkl,nlj->ij", J, W, J), sigma
+
+
 def _finish(T: np.ndarray, points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: OdometryConfig) -> PnPResult:
     err = reprojection_errors(T, points, uv, K)
     inl = err <= cfg.pnp_reprojection_px

@@ -139,6 +139,20 @@ def test_blurred_keyframes_disparities_weigh_less_so_their_bias_does_not_shorten
     assert errors[BackendConfig().blur_disparity_sigma] < 0.5 * errors[0.0]
 
 
+def test_the_guard_flags_links_where_ba_and_the_front_end_disagree_beyond_its_uncertainty():
+    rng, poses, pts, fe = _scene()
+    consistent = make_sequence(poses, pts, CAM, rng, pixel_noise=0.3)        # front end = truth
+    be, stats = _run(consistent, global_opt=False)
+    m = be.metrics()["ba_vs_odometry"]
+    assert m["links"] == len(poses) - 1 and m["beyond"] == 0
+    assert all(np.isfinite(s.odometry_chi2) for s in stats[1:]) and math.isnan(stats[0].odometry_chi2)
+    drifted = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.3)   # 10 cm, 2 deg off
+    be, _ = _run(drifted, global_opt=False)
+    chi2 = be.odometry_disagreement()
+    m = be.metrics()["ba_vs_odometry"]
+    assert m["beyond"] == len(poses) - 1 and m["worst_keyframes"][0] == max(chi2, key=chi2.get)
+
+
 def test_robust_kernel_and_outlier_removal_survive_ten_percent_gross_outliers():
     rng, poses, pts, fe = _scene(seed=1)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, outlier_fraction=0.10)

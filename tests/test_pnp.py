@@ -98,3 +98,33 @@ def test_unknown_backend_is_an_error():
     pts, uv = _scene(20)
     with pytest.raises(ValueError, match="backend"):
         solve_pnp(pts, uv, K, OdometryConfig(), backend="magic")
+
+
+def test_pose_information_is_the_gauss_newton_information_of_the_reprojection_residuals():
+    from scipy.linalg import expm
+
+    from frontend.pnp import pose_information
+
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 240], [0, 300, 150], [0, 0, 1]])
+    P = np.c_[rng.uniform(-3, 3, 200), rng.uniform(-2, 2, 200), rng.uniform(3, 15, 200)]
+    T = make_T(Rotation.from_rotvec([0.01, 0.02, -0.01]).as_matrix(), [0.1, 0.0, 0.3])
+
+    def proj(T):
+        p = P @ T[:3, :3].T + T[:3, 3]
+        return np.c_[K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]]
+
+    def hat(x):
+        M = np.zeros((4, 4))
+        M[:3, :3] = [[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]]
+        M[:3, 3] = x[3:]
+        return M
+
+    uv = proj(T) + rng.normal(0, 0.3, (200, 2))
+    info, sigma = pose_information(T, P, uv, K)
+    assert sigma == pytest.approx(0.3, rel=0.15)
+    J = np.stack([(proj(expm(hat(e * 1e-6)) @ T) - proj(T)).reshape(-1) / 1e-6 for e in np.eye(6)], 1)
+    np.testing.assert_allclose(info, J.T @ J / sigma ** 2, rtol=1e-4, atol=1e-6 * np.abs(info).max())
+    stereo, _ = pose_information(T, P, uv, K, fb=300.0 * 0.25)       # depth errors: less known along z
+    assert stereo[5, 5] < 0.8 * info[5, 5] and np.all(np.linalg.eigvalsh(info - stereo) > -1e-6 * np.abs(info).max())
+    assert not np.any(pose_information(T, P[:3], uv[:3], K)[0])
