@@ -20,7 +20,7 @@ from frontend.geometry import inv_T, make_T, pose_error, transform_points
 # a tiny sequence: 240x150, 8 frames, moving from the third frame on
 ARGS = dict(frames=8, trajectory="loop", seed=3, scale=0.25)
 OPTS = dict(still_s=0.2, map_spacing=0.1, map_radius=8.0, progress=False)
-FILES = ("bag", "gt", "gt_cam", "calib", "gt_map", "meta_file")
+FILES = ("bag", "gt", "gt_cam", "calib", "gt_map", "gt_mesh", "meta_file")
 
 
 def _sha(path) -> str:
@@ -157,6 +157,36 @@ def test_scan_points_land_at_the_ray_cast_depth_of_the_frames(runs, world):
             _, med_off, close_off = _depth_agreement(pts, T_w_c @ make_T(np.eye(3), [0.05, 0.0, 0.0]),
                                                      pin.K, pin.dist, depth)
             assert close_off < 0.6 * close and med_off > 2 * med, (i, name, close, close_off)
+
+
+def test_mesh_holds_the_scan_and_what_the_cameras_see(runs, world):
+    import open3d as o3d
+
+    res = runs[0]
+    mesh = o3d.io.read_triangle_mesh(str(res["gt_mesh"]))
+    assert len(mesh.triangles) > 1000 and res["meta"]["gt_map"]["mesh_triangles"] == len(mesh.triangles)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    pts = np.asarray(o3d.io.read_point_cloud(str(res["gt_map"])).points)
+    d = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+    assert np.percentile(d, 99.9) < 1e-3, np.percentile(d, 99.9)      # every scan point lies on the mesh
+    # the mesh is the rendered geometry: its ray-cast depth is the renderer's (near the path)
+    cam = world.calibration.left
+    T = world.T_w_cam(0)
+    v, u = np.mgrid[0:cam.height:5, 0:cam.width:5]
+    rays_c = np.stack([(u.ravel() - cam.K[0, 2]) / cam.K[0, 0], (v.ravel() - cam.K[1, 2]) / cam.K[1, 1],
+                       np.ones(u.size)], axis=1)
+    want = world.ray_depth(T, rays_c)
+    rays = np.concatenate([np.broadcast_to(T[:3, 3], rays_c.shape), rays_c @ T[:3, :3].T], axis=1)
+    got = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    near = want < 6.0
+    assert near.sum() > 200 and np.allclose(got[near], want[near], atol=1e-3)
+    # a different world's mesh does not hold this scan
+    other = ForestWorld(ARGS["frames"], ARGS["trajectory"], ARGS["seed"] + 1, ARGS["scale"])
+    V, F, _ = other.ground_truth_mesh(OPTS["map_radius"])
+    s2 = o3d.t.geometry.RaycastingScene()
+    s2.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    assert np.median(s2.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()) > 0.01
 
 
 def test_images_are_textured_everywhere_but_the_sky(world):

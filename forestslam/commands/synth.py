@@ -53,7 +53,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     for r in meta["revisits"]:
         print(f"revisit ({r['kind']}, heading diff {r['heading_diff_deg']:.0f} deg): frames "
               f"{r['a'][0]}-{r['a'][1]} and {r['b'][0]}-{r['b'][1]}")
-    for key in ("bag", "gt", "gt_cam", "calib", "gt_map", "meta_file"):
+    for key in ("bag", "gt", "gt_cam", "calib", "gt_map", "gt_mesh", "meta_file"):
         print(f"  {res[key]}")
     return 0
 
@@ -62,7 +62,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="render a synthetic forest sequence as a BotanicGarden-layout bag",
                        description="Ray-cast a synthetic forest (uneven ground, trunks, bushes, logs) seen by the "
                                    "BotanicGarden RGB stereo rig on a ground robot at ~1 m/s, and write "
-                                   "DIR/N.bag, N.gt.tum, N.gt_cam.tum, N.calib.yaml, N.gt_map.ply, N.meta.json. "
+                                   "DIR/N.bag, N.gt.tum, N.gt_cam.tum, N.calib.yaml, N.gt_map.ply (scan), "
+                                   "N.gt_mesh.ply (its surfaces), N.meta.json. "
                                    "The same arguments give the same bytes.")
     p.add_argument("--out", "-o", required=True, help="output folder")
     p.add_argument("--name", "-n", default="forest", help="file name stem (default forest)")

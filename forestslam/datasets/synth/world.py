@@ -3,7 +3,8 @@
 `ForestWorld(frames, trajectory, seed, scale)` is deterministic in its arguments. `render(i)`
 gives the raw (distorted) stereo pair of frame i, ray cast with Open3D through every pixel's
 undistorted ray, shaded with world-fixed textures, sun with shadows, sky and fog; `depth(i)` the
-z-depth of the same rays; `ground_truth_scan()` points sampled on the surfaces near the path.
+z-depth of the same rays; `ground_truth_scan()` points sampled on the surfaces near the path,
+`ground_truth_mesh()` the triangles of the same region.
 """
 
 from __future__ import annotations
@@ -487,6 +488,27 @@ class ForestWorld:
             col[s:e] = lin
         rgb = self.to_8bit(col[None], 1.0, 0, 0.0, rng)[0]
         return p, rgb
+
+    def ground_truth_mesh(self, radius: float = 15.0, max_height: float = 8.0,
+                          margin: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scene's triangles in the region `ground_truth_scan` samples, for point-to-mesh
+        evaluation: (V,3) float64 vertices, (F,3) int64 faces, (F,) int8 materials. A triangle is
+        kept whole when its centroid lies within `radius` + `margin` m (horizontally) of the path
+        and (objects) its lowest vertex is at most `max_height` + `margin` m above the ground, so a
+        map point at the scan's border still finds its own surface; the scene does not move."""
+        from scipy.spatial import cKDTree
+
+        self._build()
+        V, F = self.scene.vertices, self.scene.faces
+        cen = V[F].mean(axis=1)
+        lim = radius + margin
+        keep = cKDTree(self.path.samples(0.2)).query(cen[:, :2], distance_upper_bound=lim)[0] <= lim
+        obj = keep & (self.scene.material != sc.GROUND)
+        idx = np.nonzero(obj)[0]
+        low = V[F[idx]].min(axis=1)
+        keep[idx] = low[:, 2] <= self.scene.ground_height(low[:, 0], low[:, 1]) + max_height + margin
+        used, F_new = np.unique(F[keep], return_inverse=True)
+        return V[used], F_new.reshape(-1, 3).astype(np.int64), self.scene.material[keep]
 
     def _inside_objects(self, p: np.ndarray, n: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
         """(N,) bool: surface points enclosed by another (closed) object, e.g. ground under a bush

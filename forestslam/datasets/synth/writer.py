@@ -3,7 +3,8 @@
 Writes into `out_dir`: `<name>.bag` (ROS1: two `sensor_msgs/Image` RGB topics and `/gt_poses`
 body poses at twice the image rate, z-up world), `<name>.gt.tum` (body) and `<name>.gt_cam.tum`
 (left camera) at the image stamps, `<name>.calib.yaml` (the scaled BotanicGarden calibration),
-`<name>.gt_map.ply` (dense ground-truth scan) and `<name>.meta.json` (path length, revisits),
+`<name>.gt_map.ply` (dense ground-truth scan), `<name>.gt_mesh.ply` (the triangles the scan was
+sampled from, for point-to-mesh map accuracy) and `<name>.meta.json` (path length, revisits),
 the last one written last. Same arguments, same bytes.
 """
 
@@ -29,7 +30,7 @@ log = logging.getLogger(__name__)
 GENERATOR = "forestslam.synth/1"
 
 SEQUENCE_FILES = (("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
-                  ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))
+                  ("gt_map", ".gt_map.ply"), ("gt_mesh", ".gt_mesh.ply"), ("meta_file", ".meta.json"))
 
 
 def sequence_files(out_dir: str | os.PathLike, name: str) -> dict[str, Path]:
@@ -79,6 +80,19 @@ def write_point_cloud_ply(path: str | os.PathLike, points: np.ndarray, colors_u8
             raise OSError(f"Open3D could not write {path}")
 
 
+def write_mesh_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Binary PLY triangle mesh (float32 vertices, no normals or colours) via Open3D, written atomically."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
+                                          write_vertex_normals=False, write_vertex_colors=False,
+                                          print_progress=False):
+            raise OSError(f"Open3D could not write {path}")
+
+
 def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: str = "loop", seed: int = 0,
                scale: float = 0.5, blur: int = 0, exposure_jitter: float = 0.0, progress: bool = True, *,
                still_s: float = 1.0, map_spacing: float = 0.05, map_radius: float = 15.0,
@@ -88,7 +102,7 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     `still_s` (stationary start), `map_*` (ground-truth scan density, reach and height)
     and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks; `workers` > 1 renders
     the frames in that many processes (the shading is single-threaded numpy). Returns the written
-    paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `meta_file`) and the metadata (`meta`)."""
+    paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `gt_mesh`, `meta_file`) and the metadata (`meta`)."""
     from forestslam.config import load_config
     from forestslam.paths import config_path
 
@@ -108,6 +122,8 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     t0 = time.perf_counter()
     points, colors = world.ground_truth_scan(map_spacing, map_radius, map_max_height)
     write_point_cloud_ply(paths["gt_map"], points, colors)
+    mesh_v, mesh_f, _ = world.ground_truth_mesh(map_radius, map_max_height)
+    write_mesh_ply(paths["gt_mesh"], mesh_v, mesh_f)
     t_map = time.perf_counter() - t0
 
     images = _frame_stream(world, world_args, world_kwargs, frames, blur, exposure_jitter, workers, name, progress)
@@ -116,7 +132,7 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     t_render = time.perf_counter() - t0
 
     gt_map = {"points": int(len(points)), "spacing_m": float(map_spacing), "radius_m": float(map_radius),
-              "max_height_m": float(map_max_height)}
+              "max_height_m": float(map_max_height), "mesh_triangles": int(len(mesh_f))}
     meta = _metadata(world, dataset, paths, counts, gt_map, name=name, frames=frames, trajectory=trajectory,
                      seed=seed, scale=scale, blur=blur, exposure_jitter=exposure_jitter, still_s=still_s)
     write_text_atomic(paths["meta_file"], json.dumps(meta, indent=2) + "\n")
