@@ -153,6 +153,8 @@ class EvalConfig(_Strict):
     rpe_long_segment_m: float = 100.0
     rpe_short_path_m: float = 300.0
     gt_map: str | None = None                          # ground-truth scan for map-eval
+    # its surface mesh (point-to-mesh accuracy); default: NAME.gt_mesh.ply beside NAME.gt_map.ply when there
+    gt_mesh: str | None = None
     T_gt_world: list[list[float]] | None = None
     revisit_max_dist_m: float = 3.0
     revisit_max_angle_deg: float = 30.0

@@ -61,6 +61,20 @@ def find_gt_map(cfg: Config, sequence_path: Path) -> Path | None:
     return cand if cand.is_file() else None
 
 
+def find_gt_mesh(cfg: Config, gt_map: Path) -> Path | None:
+    """`eval.gt_mesh`, else the surface mesh beside the scan (NAME.gt_mesh.ply beside NAME.gt_map.ply,
+    gt_mesh.ply beside gt_map.ply, as `forest-slam synth` writes them); None when there is none."""
+    if cfg.eval.gt_mesh:
+        p = Path(cfg.eval.gt_mesh)
+        if not p.is_file():
+            raise UserError(f"eval.gt_mesh: ground-truth mesh not found: {p}")
+        return p
+    name = gt_map.name
+    stem = name[: -len("gt_map.ply")] if name.endswith("gt_map.ply") else None
+    cand = None if stem is None else gt_map.with_name(stem + "gt_mesh.ply")
+    return cand if cand is not None and cand.is_file() else None
+
+
 def write_trajectories(out: Path, cam_traj: dict[str, Trajectory], sequence: str, features: str,
                        mode: str) -> str:
     """One TUM file per trajectory, plus trajectory_optimised.tum (the best one); returns its name."""
@@ -156,13 +170,15 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
     """Compare maps with the ground-truth scan. Each map lives in its estimate's world; the
     transform into the scan's world is the SE(3) alignment of that trajectory to the ground truth
     (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>).
-    Completeness counts the scan points the keyframe cameras could see within the map's range."""
+    Completeness counts the scan points the keyframe cameras could see within the map's range,
+    accuracy the map points within that range of a keyframe; point-to-mesh where the scan has a
+    mesh (`find_gt_mesh`), else point-to-plane."""
     from mapping.cloud import effective_max_depth
     from mapping.evaluate import evaluate_map, error_image
 
-    from mapping.fusion import read_ply
+    from mapping.fusion import read_gt
 
-    gt_pts = np.asarray(read_ply(gt_map, what="ground-truth map").points)
+    gt_pts, gt_normals, gt_mesh = read_gt(gt_map, find_gt_mesh(cfg, gt_map))
     res = {}
     for name, pcd in maps.items():
         traj = cam_traj[name]
@@ -173,8 +189,9 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
         ids = sorted(kf)
         if len(ids) > MAX_VISIBILITY_POSES:  # about 1 s each; an even subset sees the same region
             ids = [ids[k] for k in np.linspace(0, len(ids) - 1, MAX_VISIBILITY_POSES).round().astype(int)]
-        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est,
-                         observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
+        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est, gt_normals=gt_normals,
+                         gt_mesh=gt_mesh, observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
+                         observed_positions=np.stack([kf[i][:3, 3] for i in sorted(kf)]),
                          max_range=effective_max_depth(camera, cfg.mapping))
         res[name] = m.to_dict()
         if name == best:

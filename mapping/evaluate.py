@@ -1,10 +1,15 @@
 """Comparison of a map with a ground-truth scan: accuracy, completeness, F-score, Chamfer, optional ICP.
 
-Accuracy is map -> ground truth (each map point's distance to the nearest GT point, against the
-whole scan); completeness is ground truth -> map over the GT points the cameras observed, so
-unvisited parts of the scan do not count: those some camera sees within `max_range` (visibility
-crop, given camera poses and intrinsics) or, more roughly, those within `max_range` of a camera
-position. Knows nothing of files or plots (see mapping.plots and `forest-slam map-eval`).
+Accuracy is map -> ground-truth surface, over the map points within `max_range` of a camera
+position (all of them without a crop): the distance to the ground-truth mesh when one is given
+(`point_to_mesh`), else to the scan's local surface (`point_to_plane`: the small disk of the
+nearest scan sample, perpendicular to its normal, with a radius that covers the scan's gaps). A scan is a
+point sample; the distance to the nearest scan point (`point_to_point`, the published tables'
+figure, kept beside the others) counts the scan's spacing as error: a perfect map on a scan of
+5 cm spacing scores about 2 cm. Completeness is ground truth -> map over the GT points the cameras
+observed, so unvisited parts of the scan do not count: those some camera sees within `max_range`
+(visibility crop, given camera poses and intrinsics) or, more roughly, those within `max_range`
+of a camera position. Knows nothing of files or plots (see mapping.plots and `forest-slam map-eval`).
 """
 
 from __future__ import annotations
@@ -66,6 +71,14 @@ class MapMetrics:
     max_range: float | None
     crop: str = "none"                              # which GT points count for completeness: visibility | distance | none
     icp: IcpReport | None = None
+    # accuracy_*, precision and fscore are measured by this distance: point_to_mesh | point_to_plane
+    accuracy_method: str = "point_to_plane"
+    n_map_evaluated: int = 0                        # map points within max_range of a camera (all without a crop)
+    gt_spacing_m: float = float("nan")              # the scan's spacing: sqrt of its surface area per point
+    # every accuracy measure, mean / median / p90 (m); point_to_mesh only with a mesh
+    accuracy_by_method: dict[str, dict[str, float]] = field(default_factory=dict)
+    fscore_point_to_point: dict[str, float] = field(default_factory=dict)  # F-score with point-to-point precision
+    warnings: list[str] = field(default_factory=list)
     # per-point results for pictures, not part of the summary
     points_eval: np.ndarray | None = field(default=None, repr=False, compare=False)   # (N,3) map in the GT frame
     map_errors: np.ndarray | None = field(default=None, repr=False, compare=False)    # (N,) accuracy distances
@@ -79,16 +92,27 @@ class MapMetrics:
     def table(self) -> str:
         """A plain-text table for the terminal and reports."""
         rows = [
-            ("points (map / GT / GT observed)", f"{self.n_map} / {self.n_gt} / {self.n_gt_observed}"),
+            ("points (map / map evaluated / GT / GT observed)",
+             f"{self.n_map} / {self.n_map_evaluated} / {self.n_gt} / {self.n_gt_observed}"),
             ("observed region", self.crop if self.max_range is None else f"{self.crop}, {self.max_range:.1f} m"),
-            ("accuracy mean / median / p90 (m)",
-             f"{self.accuracy_mean:.4f} / {self.accuracy_median:.4f} / {self.accuracy_p90:.4f}"),
+            ("ground-truth spacing (m)", f"{self.gt_spacing_m:.4f}"),
+        ]
+        rows.append(("accuracy mean / median / p90 (m)",
+                     f"{self.accuracy_mean:.4f} / {self.accuracy_median:.4f} / {self.accuracy_p90:.4f}"
+                     f"  ({self.accuracy_method.replace('_', '-')}; precision and F-score use it)"))
+        for name, a in self.accuracy_by_method.items():
+            if name != self.accuracy_method:
+                rows.append((f"  {name.replace('_', '-')} mean / median / p90 (m)",
+                             f"{a['mean']:.4f} / {a['median']:.4f} / {a['p90']:.4f}"))
+        rows += [
             ("completeness mean / median / p90 (m)",
              f"{self.completeness_mean:.4f} / {self.completeness_median:.4f} / {self.completeness_p90:.4f}"),
             ("chamfer (m)", f"{self.chamfer:.4f}"),
         ]
         for k in self.fscore:
-            rows.append((f"P / R / F @ {k} cm", f"{self.precision[k]:.3f} / {self.recall[k]:.3f} / {self.fscore[k]:.3f}"))
+            pp = self.fscore_point_to_point.get(k)
+            rows.append((f"P / R / F @ {k} cm", f"{self.precision[k]:.3f} / {self.recall[k]:.3f} / {self.fscore[k]:.3f}"
+                         + ("" if pp is None else f"  (point-to-point F {pp:.3f})")))
         if self.icp is not None:
             i = self.icp
             rows += [
@@ -97,6 +121,7 @@ class MapMetrics:
                 ("ICP accuracy median before -> after (m)", f"{i.accuracy_median_before:.4f} -> {self.accuracy_median:.4f}"),
                 ("ICP correction (m / deg)", f"{i.correction_translation_m:.4f} / {i.correction_rotation_deg:.3f}"),
             ]
+        rows += [("warning", w) for w in self.warnings]
         w = max(len(r[0]) for r in rows)
         return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 
@@ -111,6 +136,91 @@ def _nn_distances(src: np.ndarray, dst_pcd: o3d.geometry.PointCloud) -> np.ndarr
     if len(dst_pcd.points) == 0:
         return np.full(len(src), np.inf)
     return np.asarray(to_o3d(src).compute_point_cloud_distance(dst_pcd))
+
+
+SPACING_NEIGHBOURS = 12       # the k-th neighbour's disk holds k points: area per point = pi r_k^2 / k
+NORMAL_RADIUS_SPACINGS = 3.0  # normals of a scan without them: local planes over this many spacings
+DISK_RADIUS_SPACINGS = 1.25   # a sample's disk: 99 % of a uniformly random scan's surface lies this near a sample
+
+
+def scan_spacing(points: np.ndarray, *, k: int = SPACING_NEIGHBOURS, n_sample: int = 4000, seed: int = 0) -> float:
+    """A scan's spacing: the square root of its surface area per point, median over `n_sample` samples
+    of sqrt(pi r_k^2 / k) with r_k the distance to the k-th nearest point. One point per s x s
+    (random or on a grid) gives about s; the median nearest-neighbour distance of a random sampling
+    is about half of it."""
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(P) <= k:
+        return float("nan")
+    sample = P[np.random.default_rng(seed).choice(len(P), size=min(len(P), n_sample), replace=False)]
+    r = cKDTree(P).query(sample, k=k + 1)[0][:, k]
+    return float(np.median(np.sqrt(np.pi * r * r / k)))
+
+
+def scan_normals(points: np.ndarray, spacing: float) -> np.ndarray:
+    """(N,3) unit normals of a scan from local planes (Open3D, radius NORMAL_RADIUS_SPACINGS x spacing, at
+    most 30 neighbours); the sign is arbitrary, point-to-plane uses |n . d|."""
+    pcd = to_o3d(points)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_SPACINGS * spacing, max_nn=30))
+    return np.asarray(pcd.normals)
+
+
+def point_to_plane_distances(src: np.ndarray, gt_points: np.ndarray, gt_normals: np.ndarray, spacing: float, *,
+                             tree: cKDTree | None = None, chunk: int = 500_000) -> np.ndarray:
+    """(N,) distance of each point to the scan's surface near its nearest sample: the disk centred on
+    that sample, perpendicular to its normal, of radius DISK_RADIUS_SPACINGS x `spacing`. On a flat
+    surface the distance is the offset along the normal whatever the spacing; on a curved one of
+    radius R it adds about t^2 / 2R for a nearest sample t away (a few millimetres on a 30 cm trunk
+    scanned at 10 cm); beside the scan (past its border, across a gap) it grows like the distance
+    to the disk's rim."""
+    P = np.asarray(src, dtype=float).reshape(-1, 3)
+    if len(P) == 0:
+        return np.zeros(0)
+    G = np.asarray(gt_points, dtype=float)
+    if len(G) == 0:
+        return np.full(len(P), np.inf)
+    tree = cKDTree(G) if tree is None else tree
+    radius = DISK_RADIUS_SPACINGS * spacing
+    out = np.empty(len(P))
+    for s in range(0, len(P), chunk):
+        p = P[s:s + chunk]
+        dist, idx = tree.query(p, k=1)
+        dn = np.abs(np.einsum("nj,nj->n", p - G[idx], gt_normals[idx]))
+        dt = np.sqrt(np.maximum(dist * dist - dn * dn, 0.0))
+        out[s:s + chunk] = np.sqrt(dn * dn + np.maximum(dt - radius, 0.0) ** 2)
+    return out
+
+
+class MeshSurface:
+    """A ground-truth triangle mesh for exact point-to-mesh distances (Open3D RaycastingScene).
+
+    Kept in float32 about its centre (subtracted from mesh and queries): float32 world coordinates
+    of a scan far from its origin would cost millimetres."""
+
+    def __init__(self, mesh) -> None:
+        """`mesh`: an Open3D TriangleMesh, or (vertices (V,3), faces (F,3))."""
+        if isinstance(mesh, o3d.geometry.TriangleMesh):
+            V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        else:
+            V, F = mesh
+        V, F = np.asarray(V, dtype=np.float64).reshape(-1, 3), np.asarray(F, dtype=np.int64).reshape(-1, 3)
+        if len(F) == 0:
+            raise ValueError("ground-truth mesh has no triangles")
+        if F.min() < 0 or F.max() >= len(V):
+            raise ValueError(f"ground-truth mesh: faces index {F.max()} of {len(V)} vertices")
+        self.n_triangles = len(F)
+        self.origin = V.mean(axis=0)
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor((V - self.origin).astype(np.float32)),
+                                  o3d.core.Tensor(F.astype(np.uint32)))
+
+    def distances(self, points: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+        """(N,) distance of each point to the nearest triangle."""
+        P = np.asarray(points, dtype=float).reshape(-1, 3)
+        out = np.empty(len(P))
+        for s in range(0, len(P), chunk):
+            q = (P[s:s + chunk] - self.origin).astype(np.float32)
+            out[s:s + chunk] = self._scene.compute_distance(o3d.core.Tensor(q)).numpy()
+        return out
 
 
 def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range: float) -> np.ndarray:
@@ -213,13 +323,87 @@ def _summary(acc: np.ndarray, comp: np.ndarray, thresholds) -> dict:
                 chamfer=0.5 * (am + cm), precision=P, recall=R, fscore=F)
 
 
+class _Surface:
+    """The ground truth that accuracy is measured against: the scan (points, normals, spacing) and
+    optionally its mesh."""
+
+    def __init__(self, G: np.ndarray, normals: np.ndarray | None, mesh) -> None:
+        self.points = G
+        self.pcd = to_o3d(G)
+        self.spacing = scan_spacing(G)
+        sp = self.spacing if np.isfinite(self.spacing) else 0.05
+        self.normals = scan_normals(G, sp) if normals is None else normals
+        self.disk_spacing = sp
+        self.tree = cKDTree(G)
+        self.mesh = mesh if (mesh is None or isinstance(mesh, MeshSurface)) else MeshSurface(mesh)
+
+    def distances(self, P: np.ndarray) -> tuple[str, dict[str, np.ndarray]]:
+        """The primary method's name and every method's (N,) map -> ground-truth distances."""
+        d = {"point_to_point": _nn_distances(P, self.pcd),
+             "point_to_plane": point_to_plane_distances(P, self.points, self.normals, self.disk_spacing,
+                                                        tree=self.tree)}
+        if self.mesh is not None:
+            d["point_to_mesh"] = self.mesh.distances(P)
+        return ("point_to_mesh" if self.mesh is not None else "point_to_plane"), d
+
+
+def _ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None, gt_voxel_size: float | None,
+                  gt_mesh) -> _Surface:
+    G = np.asarray(gt_points, dtype=float).reshape(-1, 3)
+    N = None if gt_normals is None else np.asarray(gt_normals, dtype=float).reshape(-1, 3)
+    if N is not None and len(N) != len(G):
+        raise ValueError(f"ground truth has {len(G)} points but {len(N)} normals")
+    ok = np.isfinite(G).all(axis=1) & (True if N is None else np.isfinite(N).all(axis=1))
+    G, N = G[ok], (None if N is None else N[ok])
+    if len(G) == 0:
+        raise ValueError("ground-truth cloud has no points")
+    if gt_voxel_size:
+        pcd = to_o3d(G)
+        if N is not None:
+            pcd.normals = o3d.utility.Vector3dVector(N)
+        pcd = pcd.voxel_down_sample(float(gt_voxel_size))
+        G, N = np.asarray(pcd.points), (np.asarray(pcd.normals) if N is not None else None)
+    if N is not None:
+        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    return _Surface(G, N, gt_mesh)
+
+
+def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range: float):
+    """(GT observed mask or None, crop name, range or None, camera positions in the GT frame or None)."""
+    if poses is not None:
+        poses = np.einsum("ij,njk->nik", T, np.asarray(poses, float).reshape(-1, 4, 4))
+    pos = None
+    if positions is not None:
+        pos = transform_points(T, np.asarray(positions, float).reshape(-1, 3))
+    elif poses is not None:
+        pos = poses[:, :3, 3]
+    if poses is not None and camera is not None:
+        return visibility_mask(G, poses, camera, max_range), "visibility", float(max_range), pos
+    if pos is not None:
+        return observed_mask(G, pos, max_range), "distance", float(max_range), pos
+    return None, "none", None, None
+
+
+def _spacing_warnings(thresholds, spacing: float) -> list[str]:
+    out = []
+    for t in thresholds:
+        if np.isfinite(spacing) and t < 2 * spacing:
+            msg = (f"F-score threshold {t * 100:g} cm is below twice the ground truth's spacing "
+                   f"({spacing * 100:.1f} cm): its point-to-point precision and its recall measure the scan's "
+                   f"sampling as much as the map")
+            log.warning(msg)
+            out.append(msg)
+    return out
+
+
 def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: np.ndarray | None = None,
                  observed_positions: np.ndarray | None = None, max_range: float = 15.0, icp: bool = False,
                  icp_method: Literal["point_to_point", "point_to_plane"] = "point_to_plane",
                  icp_max_distance: float = 0.5, icp_iterations: int = 50,
                  thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
                  gt_voxel_size: float | None = None, observed_poses: np.ndarray | None = None,
-                 camera: StereoCamera | None = None) -> MapMetrics:
+                 camera: StereoCamera | None = None, gt_normals: np.ndarray | None = None,
+                 gt_mesh=None) -> MapMetrics:
     """Compare a map (N,3, world frame) with a ground-truth scan (M,3, GT frame).
 
     `T_gt_world` (4x4) maps world points (map, camera positions and poses) into the GT frame
@@ -230,56 +414,48 @@ def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: n
     - else `observed_positions` (K,3 camera positions, world frame; or the poses' positions):
       "distance", the points within `max_range` of a camera position;
     - else "none": the whole scan.
+    With a crop, accuracy counts the map points within `max_range` of a camera position
+    (`observed_positions`, else the poses'). Accuracy is point-to-mesh against `gt_mesh` (a
+    `MeshSurface`, an Open3D TriangleMesh or (V, F), GT frame) when given, else point-to-plane
+    with `gt_normals` (M,3; estimated from the scan when None); see the module doc.
     `icp` refines the alignment (map -> scan, `icp_method`, correspondences within
     `icp_max_distance`) before the final numbers; the numbers before ICP are in `.icp`.
     `gt_voxel_size` voxelises the scan first, so dense patches near the scanner do not dominate
     completeness.
     """
-    P = np.asarray(map_points, dtype=float).reshape(-1, 3)
-    G = np.asarray(gt_points, dtype=float).reshape(-1, 3)
-    P = P[np.isfinite(P).all(axis=1)]
-    G = G[np.isfinite(G).all(axis=1)]
-    if len(G) == 0:
-        raise ValueError("ground-truth cloud has no points")
     T = np.eye(4) if T_gt_world is None else np.asarray(T_gt_world, dtype=float)
     if T.shape != (4, 4):
         raise ValueError(f"T_gt_world must be 4x4, got {T.shape}")
-    P = transform_points(T, P)
-    gt_pcd = to_o3d(G)
-    if gt_voxel_size:
-        gt_pcd = gt_pcd.voxel_down_sample(float(gt_voxel_size))
-        G = np.asarray(gt_pcd.points)
-
-    rng: float | None = float(max_range)
-    if observed_poses is not None and camera is not None:
-        poses_gt = np.einsum("ij,njk->nik", T, np.asarray(observed_poses, float).reshape(-1, 4, 4))
-        obs, crop = visibility_mask(G, poses_gt, camera, max_range), "visibility"
-    elif observed_positions is not None or observed_poses is not None:
-        pos = (np.asarray(observed_poses, float).reshape(-1, 4, 4)[:, :3, 3] if observed_positions is None
-               else np.asarray(observed_positions, float).reshape(-1, 3))
-        obs, crop = observed_mask(G, transform_points(T, pos), max_range), "distance"
-    else:
-        obs, crop, rng = None, "none", None
+    P = np.asarray(map_points, dtype=float).reshape(-1, 3)
+    P = transform_points(T, P[np.isfinite(P).all(axis=1)])
+    gt = _ground_truth(gt_points, gt_normals, gt_voxel_size, gt_mesh)
+    G = gt.points
+    obs, crop, rng, pos = _observed(G, T, observed_positions, observed_poses, camera, max_range)
     G_obs = G if obs is None else G[obs]
     if len(G_obs) == 0:
         log.warning("no ground-truth point is observed (%s crop, %.1f m): completeness is undefined", crop, max_range)
+    in_range = np.ones(len(P), bool) if pos is None else observed_mask(P, pos, max_range)
 
     icp_report = None
     if icp and len(P) >= 3 and len(G_obs) >= 3:
-        acc0 = _nn_distances(P, gt_pcd)
-        comp0 = _nn_distances(G_obs, to_o3d(P))
-        before = _summary(acc0, comp0, thresholds)
+        method, acc0 = gt.distances(P[in_range])
+        before = _summary(acc0[method], _nn_distances(G_obs, to_o3d(P)), thresholds)
         # target: the scan around the map (not the observed crop, whose border would pull the map)
         lo, hi = P.min(axis=0) - icp_max_distance, P.max(axis=0) + icp_max_distance
-        target = gt_pcd.crop(o3d.geometry.AxisAlignedBoundingBox(lo, hi))
+        target = gt.pcd.crop(o3d.geometry.AxisAlignedBoundingBox(lo, hi))
         T_corr, icp_report = _icp(P, target, icp_method, icp_max_distance, icp_iterations, before)
         P = transform_points(T_corr, P)
 
-    acc = _nn_distances(P, gt_pcd)
+    method, acc = gt.distances(P[in_range])
     comp = _nn_distances(G_obs, to_o3d(P))
-    s = _summary(acc, comp, thresholds)
+    s = _summary(acc[method], comp, thresholds)
+    by_method = {k: dict(zip(("mean", "median", "p90"), _stats(v))) for k, v in acc.items()}
+    f_pp = _summary(acc["point_to_point"], comp, thresholds)["fscore"]
     return MapMetrics(n_map=len(P), n_gt=len(G), n_gt_observed=len(G_obs), max_range=rng, crop=crop, icp=icp_report,
-                      points_eval=P.astype(np.float32), map_errors=acc.astype(np.float32), **s)
+                      accuracy_method=method, n_map_evaluated=int(in_range.sum()), gt_spacing_m=gt.spacing,
+                      accuracy_by_method=by_method, fscore_point_to_point=f_pp,
+                      warnings=_spacing_warnings(thresholds, gt.spacing),
+                      points_eval=P[in_range].astype(np.float32), map_errors=acc[method].astype(np.float32), **s)
 
 
 def _icp(P: np.ndarray, target: o3d.geometry.PointCloud, method: str, max_dist: float, iterations: int,

@@ -239,6 +239,35 @@ def read_ply(path: str | os.PathLike, *, allow_empty: bool = False, what: str = 
     return pcd
 
 
+def read_mesh(path: str | os.PathLike, what: str = "ground-truth mesh") -> o3d.geometry.TriangleMesh:
+    """Read a triangle mesh (PLY, OBJ, ... by extension); `MapFileError` naming the file when it is
+    missing, unreadable or has no triangles."""
+    p = Path(path)
+    if not p.is_file():
+        raise MapFileError(f"{what} file not found: {p}")
+    mesh = o3d.io.read_triangle_mesh(str(p))
+    if len(mesh.triangles) == 0:
+        raise MapFileError(f"{what} file has no triangles (or could not be parsed as a mesh): {p}")
+    V = np.asarray(mesh.vertices)
+    if not np.isfinite(V).all():
+        raise MapFileError(f"{what} file has non-finite vertices: {p}")
+    return mesh
+
+
+def read_gt(scan_path: str | os.PathLike, mesh_path: str | os.PathLike | None = None):
+    """A ground truth for `mapping.evaluate.evaluate_map`: the scan's (M,3) points, its (M,3)
+    normals (the file's, else estimated once here from its measured spacing) and the
+    `MeshSurface` of `mesh_path` (None without one)."""
+    from mapping.evaluate import MeshSurface, scan_normals, scan_spacing
+
+    pcd = read_ply(scan_path, what="ground-truth map")
+    G = np.asarray(pcd.points)
+    spacing = scan_spacing(G)
+    N = np.asarray(pcd.normals) if pcd.has_normals() else (scan_normals(G, spacing) if np.isfinite(spacing) else None)
+    mesh = None if mesh_path is None else MeshSurface(read_mesh(mesh_path))
+    return G, N, mesh
+
+
 def _ply_vertex_count(p: Path) -> int | None:
     """Vertex count from a PLY header (None when the header cannot be read)."""
     try:

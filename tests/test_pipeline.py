@@ -79,6 +79,10 @@ def test_map_is_compared_with_the_ground_truth_scan(run):
     for name, m in ev.items():
         assert m["n_map"] > 1000
         assert m["accuracy_median"] < 0.15, (name, m["accuracy_median"])
+        # synth writes the scan's mesh beside it: the run scores point-to-mesh, the others beside it
+        assert m["accuracy_method"] == "point_to_mesh"
+        assert set(m["accuracy_by_method"]) == {"point_to_point", "point_to_plane", "point_to_mesh"}
+        assert m["gt_spacing_m"] == pytest.approx(0.08, rel=0.2) and 0 < m["n_map_evaluated"] <= m["n_map"]
 
 
 def test_loop_off_gives_odometry_and_ba_only(tiny_bag, tmp_path):

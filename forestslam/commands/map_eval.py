@@ -25,6 +25,10 @@ def add_parser(subparsers) -> None:
                     "precision/recall/F-score at thresholds and Chamfer distance; optional ICP refinement.")
     p.add_argument("--map", required=True, type=Path, help="the map (PLY) in the world frame")
     p.add_argument("--gt", required=True, type=Path, help="the ground-truth scan (PLY)")
+    p.add_argument("--gt-mesh", dest="gt_mesh", type=Path, default=None,
+                   help="the ground truth's surface mesh (PLY, OBJ): accuracy point-to-mesh (default: "
+                        "NAME.gt_mesh.ply beside NAME.gt_map.ply when there, as synth writes it; else "
+                        "point-to-plane with the scan's normals)")
     p.add_argument("--T-gt-world", dest="T_gt_world", type=Path, default=None,
                    help="4x4 transform world -> GT frame: text (16 numbers, MATLAB [..;..] accepted), YAML or JSON")
     p.add_argument("--icp", action="store_true", help="refine the alignment with ICP (reports before and after)")
@@ -35,7 +39,11 @@ def add_parser(subparsers) -> None:
                         "use the map's range (forest-slam run logs it: 8 m for 480x300 BotanicGarden images)")
     p.add_argument("--trajectory", type=Path, default=None,
                    help="TUM trajectory (world frame) of the cameras, for the observed-region crop of the GT: "
-                        "GT points within --max-range of a camera position")
+                        "GT points within --max-range of a camera position (and map points within it count "
+                        "for accuracy)")
+    p.add_argument("--gt-trajectory", dest="gt_trajectory", type=Path, default=None,
+                   help="ground-truth TUM trajectory of the same camera: the map's world is aligned to it by "
+                        "the SE(3) alignment of --trajectory (as `forest-slam run` does), before --T-gt-world")
     p.add_argument("--calib", type=Path, default=None,
                    help="stereo calibration YAML; with --trajectory the crop keeps only the GT points some camera "
                         "sees (in its image, not occluded) within --max-range")
@@ -43,6 +51,8 @@ def add_parser(subparsers) -> None:
                    help="at most this many (evenly spaced) trajectory poses for the visibility crop (default 300)")
     p.add_argument("--thresholds", type=float, nargs="+", default=[0.05, 0.10, 0.20], help="F-score thresholds (m)")
     p.add_argument("--gt-voxel", type=float, default=None, help="voxelise the GT scan first (m)")
+    p.add_argument("--no-mesh", dest="no_mesh", action="store_true",
+                   help="ignore a mesh beside the scan: accuracy point-to-plane")
     p.add_argument("--out", type=Path, default=None, help=f"folder for {JSON_NAME} and {PNG_NAME} (default: the map's folder)")
     p.set_defaults(func=run)
 
@@ -126,22 +136,51 @@ def _clean(o):
     return o
 
 
+def _read_inputs(args: argparse.Namespace):
+    """The map's points and the ground truth (scan points, normals, mesh or None, the mesh's path)."""
+    from mapping.fusion import MapFileError, read_gt, read_ply
+
+    mesh_path = args.gt_mesh
+    if mesh_path is None and not args.no_mesh:
+        name = args.gt.name
+        if name.endswith("gt_map.ply"):
+            cand = args.gt.with_name(name[: -len("gt_map.ply")] + "gt_mesh.ply")
+            mesh_path = cand if cand.is_file() else None
+    try:
+        map_pcd = read_ply(args.map, what="map")
+        G, N, mesh = read_gt(args.gt, mesh_path)
+    except MapFileError as e:
+        raise UserError(str(e)) from None
+    return np.asarray(map_pcd.points), G, N, mesh, mesh_path
+
+
+def _transform(args: argparse.Namespace, traj) -> np.ndarray | None:
+    """World -> GT frame: --T-gt-world after the trajectory's alignment to --gt-trajectory."""
+    T = read_transform(args.T_gt_world) if args.T_gt_world else None
+    if args.gt_trajectory is None:
+        return T
+    from forestslam.datasets.trajectory import Trajectory
+    from forestslam.outputs import alignment_transform
+
+    if traj is None:
+        raise UserError("--gt-trajectory needs --trajectory (the map's trajectory, to align with it)")
+    gt = Trajectory.read_tum(args.gt_trajectory)
+    if gt.frame and traj.frame and gt.frame != traj.frame:
+        log.warning("--trajectory describes %r, --gt-trajectory %r: aligned as they are", traj.frame, gt.frame)
+    A = alignment_transform(traj, gt)
+    return A if T is None else T @ A
+
+
 def run(args: argparse.Namespace) -> int:
     from frontend.io import write_text_atomic
     from mapping.evaluate import error_image, evaluate_map
-    from mapping.fusion import MapFileError, read_ply
 
-    try:
-        map_pcd = read_ply(args.map, what="map")
-        gt_pcd = read_ply(args.gt, what="ground-truth")
-    except MapFileError as e:
-        raise UserError(str(e)) from None
     if args.max_range <= 0:
         raise UserError(f"--max-range must be positive, got {args.max_range}")
     if any(t <= 0 for t in args.thresholds):
         raise UserError(f"--thresholds must be positive, got {args.thresholds}")
-    T = read_transform(args.T_gt_world) if args.T_gt_world else None
-    positions = poses = camera = None
+    map_pts, G, N, mesh, mesh_path = _read_inputs(args)
+    positions = poses = camera = traj = None
     if args.trajectory:
         from forestslam.datasets.trajectory import Trajectory
 
@@ -153,15 +192,17 @@ def run(args: argparse.Namespace) -> int:
         if args.calib:
             raise UserError("--calib needs --trajectory (the camera poses for the visibility crop)")
         log.warning("no --trajectory: completeness counts the whole ground-truth scan (no observed-region crop)")
+    T = _transform(args, traj)
 
-    m = evaluate_map(np.asarray(map_pcd.points), np.asarray(gt_pcd.points), T_gt_world=T,
+    m = evaluate_map(map_pts, G, T_gt_world=T, gt_normals=N, gt_mesh=mesh,
                      observed_positions=positions, max_range=args.max_range, icp=args.icp,
                      icp_method=args.icp_method, icp_max_distance=args.icp_max_distance,
                      thresholds=tuple(args.thresholds), gt_voxel_size=args.gt_voxel,
                      observed_poses=poses, camera=camera)
     out = args.out if args.out is not None else args.map.parent
     out.mkdir(parents=True, exist_ok=True)
-    report = {"map": str(args.map), "gt": str(args.gt), "T_gt_world": None if T is None else T.tolist(),
+    report = {"map": str(args.map), "gt": str(args.gt), "gt_mesh": None if mesh_path is None else str(mesh_path),
+              "T_gt_world": None if T is None else T.tolist(),
               "trajectory": str(args.trajectory) if args.trajectory else None, **m.to_dict()}
     write_text_atomic(out / JSON_NAME, json.dumps(_clean(report), indent=2) + "\n")
     traj_plot = None

@@ -93,7 +93,8 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
     mp = (metrics.get("map") or {}).get("eval")
     if mp:
         for name, m in mp.items():
-            print(f"map ({name}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m, "
+            print(f"map ({name}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m "
+                  f"({str(m.get('accuracy_method', '')).replace('_', '-')}), "
                   f"completeness median {_fmt(m.get('completeness_median'), 4)} m, "
                   f"F-score@10cm {_fmt((m.get('fscore') or {}).get('10'))}")
     t = metrics.get("timings", {})
