@@ -7,17 +7,19 @@ re-reading images (DESIGN.md).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import open3d as o3d
 
-from frontend.geometry import back_project
+from frontend.geometry import back_project, inv_T, transform_points
 from frontend.types import DenseCloud, StereoCamera
 from mapping.config import MappingConfig
 from mapping.voxel import voxel_downsample
 
 _TEXTURE_WINDOW = 5  # pixels, side of the window of the local grey-level std
+_DZ_REL = 1e-3       # relative depth step of the numerical derivative of a neighbour's disparity
 
 
 def empty_cloud() -> DenseCloud:
@@ -94,24 +96,31 @@ def _left_right_consistent(disp: np.ndarray, disp_right: np.ndarray, max_diff: f
 
 
 def effective_max_depth(camera: StereoCamera, cfg: MappingConfig) -> float:
-    """Range of the keyframe clouds: `cfg.max_depth_m`, shortened to where the expected stereo
-    depth error z^2 * disparity_std_px / (fx * baseline) reaches `cfg.max_depth_std_m`.
+    """Range of the keyframe clouds: `cfg.max_depth_m`, shortened to where the expected depth error
+    of a map point reaches `cfg.max_depth_std_m`: z^2 * disparity_std_px / (fx * baseline) seen by
+    one keyframe, that over sqrt(n) where n = 2 * fusion_views + 1 keyframes agree on it (the
+    most `fused_keyframe_cloud` can gather, at about the same distance).
     Use it as the evaluation range (`evaluate_map(max_range=...)`)."""
     z = cfg.max_depth_m
     if cfg.max_depth_std_m is not None:
-        z = min(z, float(np.sqrt(cfg.max_depth_std_m * camera.fx * camera.baseline / cfg.disparity_std_px)))
+        n = 2 * cfg.fusion_views + 1
+        z = min(z, float(np.sqrt(cfg.max_depth_std_m * np.sqrt(n) * camera.fx * camera.baseline
+                                 / cfg.disparity_std_px)))
     return z
 
 
 def confident_mask(disparity: np.ndarray, camera: StereoCamera, cfg: MappingConfig,
-                   left: np.ndarray | None = None, disparity_right: np.ndarray | None = None) -> np.ndarray:
-    """HxW bool: finite disparity >= min, depth in [min_depth, effective_max_depth], not at a depth edge,
-    textured (when `left` is given) and left-right consistent (when `disparity_right` is given)."""
+                   left: np.ndarray | None = None, disparity_right: np.ndarray | None = None, *,
+                   max_depth: float | None = None) -> np.ndarray:
+    """HxW bool: finite disparity >= min, depth in [min_depth, `max_depth` (default
+    effective_max_depth)], not at a depth edge, textured (when `left` is given) and left-right
+    consistent (when `disparity_right` is given)."""
     disp = np.asarray(disparity, dtype=np.float32)
+    z_max = effective_max_depth(camera, cfg) if max_depth is None else max_depth
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = np.isfinite(disp) & (disp >= cfg.min_disparity_px)
         z = camera.fx * camera.baseline / np.where(ok, disp, np.nan)
-        ok &= (z >= cfg.min_depth_m) & (z <= effective_max_depth(camera, cfg))
+        ok &= (z >= cfg.min_depth_m) & (z <= z_max)
     if cfg.max_disparity_step_px is not None:
         ok &= _disparity_step(np.where(ok, disp, np.nan)) <= cfg.max_disparity_step_px
     if left is not None and cfg.min_texture is not None and cfg.min_texture > 0:
@@ -154,6 +163,94 @@ def keyframe_cloud(left_rgb: np.ndarray, disparity: np.ndarray, camera: StereoCa
     else:
         col = img[v, u, :3]
     col = col.astype(np.uint8)
+    pts, col = voxel_downsample(pts, col, cfg.keyframe_voxel_size)
+    pts, col = cap_points(pts, col, cfg.max_points_per_keyframe)
+    return DenseCloud(np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(col, np.uint8))
+
+
+@dataclass
+class DepthView:
+    """One keyframe's confident disparity (HxW float32, NaN elsewhere, no range cut), its left image
+    (for the colours) and its pose T_w_c at insertion (odometry: only poses relative to its
+    neighbours are used, and those are accurate over a few keyframes)."""
+
+    T_w_c: np.ndarray
+    disparity: np.ndarray
+    image: np.ndarray | None = None
+
+
+def depth_view(left_rgb: np.ndarray, disparity: np.ndarray, T_w_c: np.ndarray, camera: StereoCamera,
+               cfg: MappingConfig, keep_image: bool = True) -> DepthView:
+    """The DepthView of a keyframe: its disparity where `confident_mask` holds up to `cfg.max_depth_m`."""
+    disp = np.asarray(disparity, dtype=np.float32)
+    ok = confident_mask(disp, camera, cfg, left=left_rgb, max_depth=cfg.max_depth_m)
+    return DepthView(np.asarray(T_w_c, float).copy(), np.where(ok, disp, np.float32(np.nan)).astype(np.float32),
+                     np.asarray(left_rgb) if keep_image else None)
+
+
+def _disparity_residuals(X_ref: np.ndarray, T_j_ref: np.ndarray, view: DepthView, camera: StereoCamera,
+                         cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """For reference-frame points (N,3) on their pixels' rays: the residual r = measured - predicted
+    disparity in `view` (NaN where it has none) and g = d(predicted disparity) / d(reference depth)."""
+    fb = camera.fx * camera.baseline
+    Xj = transform_points(T_j_ref, X_ref)
+    Xe = transform_points(T_j_ref, X_ref * (1.0 + _DZ_REL))       # the same ray, a little deeper
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z, ze = Xj[:, 2], Xe[:, 2]
+        front = (z > cfg.min_depth_m) & (ze > cfg.min_depth_m)
+        u = (camera.fx * Xj[:, 0] / z + camera.cx).astype(np.float32)
+        v = (camera.fy * Xj[:, 1] / z + camera.cy).astype(np.float32)
+        u[~front] = -10.0
+        meas = cv2.remap(view.disparity, u.reshape(-1, 1), v.reshape(-1, 1), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).reshape(-1).astype(float)
+        r = meas - fb / z
+        g = (fb / ze - fb / z) / (X_ref[:, 2] * _DZ_REL)
+    r[~front] = np.nan
+    return r, g
+
+
+def fused_keyframe_cloud(ref: DepthView, neighbours: list[DepthView], camera: StereoCamera,
+                         cfg: MappingConfig) -> DenseCloud:
+    """The cloud of keyframe `ref` (its frame) with each pixel's depth fused over the neighbouring
+    keyframes that agree on it: the range model of the map.
+
+    Each confident pixel on the `cfg.pixel_stride` grid is a point on its ray at z = fx * b / d.
+    A neighbour agrees where its (bilinear) disparity at the point's projection differs from the
+    predicted one by at most `cfg.fusion_max_disparity_diff_px`. With the same disparity noise
+    `cfg.disparity_std_px` in every view, the depth on the ray is the least-squares fit of all
+    agreeing disparities (one Gauss-Newton step from the reference's own), and its expected error
+    is disparity_std / sqrt(sum g_j^2), g_j the change of view j's disparity per metre of depth:
+    z^2 * disparity_std / (fx * b) for the reference alone, about that over sqrt(n) for n views at a
+    similar distance. A pixel enters the map when that error is at most `cfg.max_depth_std_m`
+    (always, when None) and its depth within [min_depth_m, max_depth_m]; far surfaces enter when
+    enough keyframes agree, near ones gain accuracy. With no neighbours this is `keyframe_cloud`'s
+    rule. Points are voxelised at `cfg.keyframe_voxel_size` and capped like `keyframe_cloud`'s."""
+    disp = ref.disparity
+    s = cfg.pixel_stride
+    grid = np.zeros(disp.shape, bool)
+    grid[s // 2::s, s // 2::s] = True
+    v, u = np.nonzero(np.isfinite(disp) & grid)
+    if len(u) == 0:
+        return empty_cloud()
+    fb = camera.fx * camera.baseline
+    z = fb / disp[v, u].astype(np.float64)
+    uv = np.stack([u, v], axis=1).astype(np.float64)
+    X = back_project(camera.K, uv, z)
+    g_ref = -fb / (z * z)
+    S, num = g_ref * g_ref, np.zeros(len(z))
+    for view in neighbours:
+        r, g = _disparity_residuals(X, inv_T(view.T_w_c) @ ref.T_w_c, view, camera, cfg)
+        with np.errstate(invalid="ignore"):
+            agree = np.abs(r) <= cfg.fusion_max_disparity_diff_px
+        S[agree] += g[agree] ** 2
+        num[agree] += g[agree] * r[agree]
+    z_f = z + num / S
+    ok = (z_f >= cfg.min_depth_m) & (z_f <= cfg.max_depth_m)
+    if cfg.max_depth_std_m is not None:
+        ok &= cfg.disparity_std_px / np.sqrt(S) <= cfg.max_depth_std_m
+    pts = back_project(camera.K, uv[ok], z_f[ok])
+    img = np.asarray(ref.image)
+    col = (np.repeat(img[v[ok], u[ok]][:, None], 3, axis=1) if img.ndim == 2 else img[v[ok], u[ok], :3]).astype(np.uint8)
     pts, col = voxel_downsample(pts, col, cfg.keyframe_voxel_size)
     pts, col = cap_points(pts, col, cfg.max_points_per_keyframe)
     return DenseCloud(np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(col, np.uint8))

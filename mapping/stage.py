@@ -9,13 +9,17 @@ import numpy as np
 from frontend.config import StereoConfig
 from frontend.stereo import StereoMatcher
 from frontend.types import Keyframe, StereoCamera
-from mapping.cloud import keyframe_cloud
+from mapping.cloud import DepthView, depth_view, fused_keyframe_cloud, keyframe_cloud
 from mapping.config import MappingConfig
 from mapping.fusion import MapBuilder
 
 
 class MapFusion:
-    """Keyframe packets in (`insert`), fused maps out (`fuse`)."""
+    """Keyframe packets in (`insert`), fused maps out (`fuse`).
+
+    With `cfg.fusion_views` = W > 0 a keyframe's cloud is made once the W keyframes after it have
+    arrived (`fused_keyframe_cloud` over the W before and the W after it; the last ones at `fuse`),
+    so MapFusion holds the disparity and left image of at most 2W + 1 keyframes."""
 
     def __init__(self, cfg: MappingConfig, stereo_cfg: StereoConfig, camera: StereoCamera) -> None:
         self.cfg = cfg
@@ -23,6 +27,8 @@ class MapFusion:
         self.builder = MapBuilder(cfg)
         self._stereo_cfg = stereo_cfg
         self._stereo: StereoMatcher | None = None     # only for keyframes that arrive without a disparity map
+        self._views: list[tuple[int, DepthView]] = []  # the window: built and pending keyframes, in order
+        self._next = 0                                 # index in _views of the next keyframe to build
 
     def insert(self, kf: Keyframe) -> None:
         """The keyframe's cloud from its rectified left image and disparity (SGBM here when the
@@ -34,8 +40,26 @@ class MapFusion:
             if self._stereo is None:
                 self._stereo = StereoMatcher(self._stereo_cfg, self.camera)
             disp = self._stereo.compute_disparity(kf.image_left, kf.image_right)
-        self.builder.add(kf.id, keyframe_cloud(kf.image_left, disp, self.camera, self.cfg))
+        if self.cfg.fusion_views == 0:
+            self.builder.add(kf.id, keyframe_cloud(kf.image_left, disp, self.camera, self.cfg))
+            return
+        self._views.append((kf.id, depth_view(kf.image_left, disp, kf.T_w_c, self.camera, self.cfg)))
+        self._build_ready(final=False)
+
+    def _build_ready(self, final: bool) -> None:
+        """Make the clouds of the keyframes whose window is complete (all pending ones when `final`)."""
+        W = self.cfg.fusion_views
+        while self._next < len(self._views) and (final or len(self._views) - 1 - self._next >= W):
+            i = self._next
+            kf_id, ref = self._views[i]
+            nb = [v for _, v in self._views[max(0, i - W):i] + self._views[i + 1:i + 1 + W]]
+            self.builder.add(kf_id, fused_keyframe_cloud(ref, nb, self.camera, self.cfg))
+            ref.image = None                           # built: only its disparity serves later keyframes
+            self._next += 1
+        drop = max(0, self._next - W)
+        self._views, self._next = self._views[drop:], self._next - drop
 
     def fuse(self, kf_poses: dict[int, np.ndarray]) -> o3d.geometry.PointCloud:
         """The map with these keyframe poses (T_w_c of each keyframe id)."""
+        self._build_ready(final=True)
         return self.builder.fuse(kf_poses)

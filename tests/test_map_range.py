@@ -1,0 +1,114 @@
+"""The map's range model: a keyframe's depths fused over the neighbouring keyframes that agree, so
+far surfaces enter the map when enough views agree and near ones gain accuracy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from frontend.geometry import make_T
+from frontend.types import StereoCamera
+from mapping.cloud import DepthView, effective_max_depth, fused_keyframe_cloud, keyframe_cloud
+from mapping.config import MappingConfig
+
+CAM = StereoCamera(fx=200.0, fy=200.0, cx=119.5, cy=74.5, baseline=0.25, width=240, height=150)
+FB = CAM.fx * CAM.baseline
+
+
+def _img(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (CAM.height, CAM.width, 3), dtype=np.uint8)
+
+
+def _plane_view(Z: float, dz: float, noise_px: float = 0.0, seed: int = 0) -> DepthView:
+    """A camera `dz` m forward of the reference looking at the plane z = Z (reference frame): its
+    disparity fb / (Z - dz) everywhere, plus `noise_px` of independent noise per pixel."""
+    d = np.full((CAM.height, CAM.width), FB / (Z - dz), np.float32)
+    if noise_px:
+        d += np.random.default_rng(seed).normal(0.0, noise_px, d.shape).astype(np.float32)
+    return DepthView(make_T(np.eye(3), [0.0, 0.0, dz]), d, _img(seed))
+
+
+def _cfg(**kw) -> MappingConfig:
+    base = dict(max_depth_m=30.0, max_depth_std_m=0.5, disparity_std_px=0.25, pixel_stride=4,
+                keyframe_voxel_size=0.01, max_points_per_keyframe=None)
+    return MappingConfig(**{**base, **kw})
+
+
+def test_a_far_plane_enters_the_map_when_enough_views_agree():
+    Z = 12.0                                                  # one view: 12^2 * 0.25 / 50 = 0.72 m > 0.35
+    ref = _plane_view(Z, 0.0)
+    cfg = _cfg(max_depth_std_m=0.35)
+    alone = fused_keyframe_cloud(ref, [], CAM, cfg)
+    two = fused_keyframe_cloud(ref, [_plane_view(Z, 0.5), _plane_view(Z, -0.5)], CAM, cfg)
+    six = fused_keyframe_cloud(ref, [_plane_view(Z, 0.5 * k) for k in (-3, -2, -1, 1, 2, 3)], CAM, cfg)
+    assert len(alone.points_c) == 0 and len(two.points_c) == 0           # 0.72 / sqrt(3) = 0.42 m
+    assert len(six.points_c) > 1000                                      # 0.72 / sqrt(7) = 0.27 m
+    np.testing.assert_allclose(six.points_c[:, 2], Z, atol=1e-3)
+    # without the error limit, one view alone is kept; nothing beyond max_depth_m is
+    assert len(fused_keyframe_cloud(ref, [], CAM, _cfg(max_depth_std_m=None)).points_c) > 1000
+    assert len(fused_keyframe_cloud(ref, [], CAM, _cfg(max_depth_std_m=None, max_depth_m=10.0)).points_c) == 0
+
+
+def test_one_view_alone_follows_the_single_keyframe_rule():
+    ref = _plane_view(5.0, 0.0)
+    cfg = _cfg(max_depth_std_m=0.2, pixel_stride=2)
+    a = fused_keyframe_cloud(ref, [], CAM, cfg)
+    b = keyframe_cloud(ref.image, ref.disparity, CAM, cfg.model_copy(update={"min_texture": None,
+                                                                          "max_disparity_step_px": None}))
+    np.testing.assert_allclose(np.sort(a.points_c, axis=0), np.sort(b.points_c, axis=0), atol=1e-5)
+
+
+def test_fusion_averages_the_disparity_noise_of_the_agreeing_views():
+    Z, noise = 6.0, 0.25
+    cfg = _cfg(max_depth_std_m=None, keyframe_voxel_size=0.001, fusion_max_disparity_diff_px=1.5)
+    ref = _plane_view(Z, 0.0, noise, seed=0)
+    nb = [_plane_view(Z, 0.3 * k, noise, seed=10 + k) for k in (-4, -3, -2, -1, 1, 2, 3, 4)]
+    single = fused_keyframe_cloud(ref, [], CAM, cfg).points_c[:, 2] - Z
+    fused = fused_keyframe_cloud(ref, nb, CAM, cfg).points_c[:, 2] - Z
+    sigma_z = Z * Z * noise / FB                                          # 0.18 m
+    assert np.std(single) == pytest.approx(sigma_z, rel=0.15)
+    assert np.std(fused) < 0.5 * np.std(single) and abs(np.mean(fused)) < 0.01   # 9 views: 1/3 expected
+
+
+def test_a_view_that_sees_something_else_does_not_pull_the_depth():
+    Z = 6.0
+    ref = _plane_view(Z, 0.0)
+    occluded = _plane_view(Z, 0.5)
+    occluded.disparity[:] = FB / 2.0                                       # a trunk 2 m in front of it
+    c = fused_keyframe_cloud(ref, [occluded], CAM, _cfg(max_depth_std_m=None))
+    np.testing.assert_allclose(c.points_c[:, 2], Z, atol=1e-4)
+    # one that agrees within the threshold does pull it: half-way in disparity
+    near = _plane_view(Z, 0.0)
+    near.disparity += 0.5
+    z = fused_keyframe_cloud(ref, [near], CAM, _cfg(max_depth_std_m=None)).points_c[:, 2]
+    assert np.allclose(z, FB / (FB / Z + 0.25), atol=0.01)
+
+
+def test_the_range_grows_with_the_views_the_model_allows():
+    one = effective_max_depth(CAM, _cfg(max_depth_std_m=0.2, fusion_views=0))
+    eight = effective_max_depth(CAM, _cfg(max_depth_std_m=0.2, fusion_views=8))
+    assert one == pytest.approx(np.sqrt(0.2 * FB / 0.25))
+    assert eight == pytest.approx(one * 17 ** 0.25)
+
+
+def _kf(i: int, Z: float):
+    """What MapFusion reads of a keyframe packet: a camera 0.4 i m forward, the plane z = Z ahead."""
+    from types import SimpleNamespace
+
+    v = _plane_view(Z, 0.4 * i, seed=i)
+    return SimpleNamespace(id=i, T_w_c=v.T_w_c, image_left=v.image, image_right=v.image, disparity=v.disparity)
+
+
+@pytest.mark.parametrize("views", [0, 2])
+def test_map_fusion_builds_every_keyframe_and_holds_a_bounded_window(views):
+    from frontend.config import StereoConfig
+    from mapping.stage import MapFusion
+
+    mf = MapFusion(_cfg(fusion_views=views, max_depth_std_m=None), StereoConfig(), CAM)
+    for i in range(7):
+        mf.insert(_kf(i, 20.0))
+        assert len(mf._views) <= 2 * views + 1
+    assert len(mf.builder) == (7 if views == 0 else 7 - views)              # the last ones wait for their window
+    pcd = mf.fuse({i: make_T(np.eye(3), [0.0, 0.0, 0.4 * i]) for i in range(7)})
+    assert len(mf.builder) == 7 and len(pcd.points) > 100
+    np.testing.assert_allclose(np.asarray(pcd.points)[:, 2], 20.0, atol=1e-3)

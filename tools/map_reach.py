@@ -1,0 +1,105 @@
+"""How far the map reaches, and how well, for range-model settings: keyframe clouds of a synthetic
+sequence built from its SGBM disparities at ground-truth poses (every --every-th frame a keyframe),
+so the mapping settings are compared without tracking in the way; each setting's map is scored
+point-to-mesh within each --ranges of the keyframes (completeness over the scan points the
+keyframes see within that range).
+
+    .venv/bin/python tools/map_reach.py --bag data/loop800.bag --every 6 --ranges 8 15 \
+        --setting fusion_views=0 --setting fusion_views=8,max_depth_m=20
+
+A setting is comma-separated mapping keys (MappingConfig) on top of the defaults; the sequence
+needs NAME.gt_map.ply and NAME.gt_mesh.ply beside the bag (forest-slam synth, tools/synth_mesh.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _keyframes(bag: Path, every: int, max_frames: int | None):
+    """(rectified left RGB, SGBM disparity, ground-truth pose T_w_c of the rectified left camera) of
+    every `every`-th frame, and the rectified camera."""
+    import cv2
+    from tqdm import tqdm
+
+    from forestslam.config import load_config
+    from forestslam.datasets.sequence import open_sequence
+    from forestslam.paths import config_path
+    from frontend.stereo import StereoMatcher
+
+    cfg = load_config(config_path("synthetic.yaml"))
+    if max_frames:
+        cfg.dataset.max_frames = max_frames
+    seq = open_sequence(bag, cfg.dataset)
+    calib, gt = seq.calibration, seq.ground_truth
+    camera = calib.rectified_camera
+    stereo = StereoMatcher(cfg.stereo, camera)
+    poses = dict(zip(np.round(gt.stamps, 6), gt.poses @ calib.T_left_rectleft))
+    out = []
+    for k, frame in enumerate(tqdm(seq, total=len(seq), desc=bag.stem, unit="frame")):
+        if k % every:
+            continue
+        f = calib.rectify(frame)
+        gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (f.left, f.right))
+        out.append((f.left, stereo.compute_disparity(gl, gr), poses[round(f.stamp, 6)]))
+    return out, camera, cfg.mapping
+
+
+def _map(kfs, camera, cfg):
+    from mapping.cloud import depth_view, fused_keyframe_cloud, keyframe_cloud
+    from mapping.fusion import MapBuilder
+
+    b = MapBuilder(cfg)
+    W = cfg.fusion_views
+    views = [depth_view(img, d, T, camera, cfg) for img, d, T in kfs] if W else None
+    for i, (img, d, T) in enumerate(kfs):
+        if W == 0:
+            b.add(i, keyframe_cloud(img, d, camera, cfg))
+        else:
+            b.add(i, fused_keyframe_cloud(views[i], views[max(0, i - W):i] + views[i + 1:i + 1 + W], camera, cfg))
+    return np.asarray(b.fuse({i: T for i, (_, _, T) in enumerate(kfs)}).points)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bag", type=Path, required=True)
+    ap.add_argument("--every", type=int, default=6, help="a keyframe every this many frames")
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--ranges", type=float, nargs="+", default=[8.0, 15.0])
+    ap.add_argument("--views", type=int, default=30, help="keyframes for the visibility crop")
+    ap.add_argument("--setting", action="append", default=[], help="KEY=VALUE[,KEY=VALUE] mapping settings")
+    a = ap.parse_args()
+    from mapping.evaluate import evaluate_map, visibility_mask
+    from mapping.fusion import read_gt
+
+    kfs, camera, base = _keyframes(a.bag, a.every, a.max_frames)
+    G, N, mesh = read_gt(a.bag.with_suffix(".gt_map.ply"), a.bag.with_suffix(".gt_mesh.ply"))
+    poses = np.stack([T for _, _, T in kfs])
+    sub = poses[np.unique(np.linspace(0, len(poses) - 1, min(a.views, len(poses))).round().astype(int))]
+    seen = {r: visibility_mask(G, sub, camera, r) for r in a.ranges}
+    print(f"| {a.bag.stem} setting | points | " + " | ".join(
+        f"{r:g} m: acc med / p90 cm | F@5 / 10 / 20 | R@10" for r in a.ranges) + " | s |")
+    print("| --- " * (3 + len(a.ranges)) + "|")
+    for setting in a.setting or [""]:
+        upd = dict(kv.split("=", 1) for kv in setting.split(",") if kv)
+        cfg = base.model_validate({**base.model_dump(), **upd})
+        t0 = time.perf_counter()
+        P = _map(kfs, camera, cfg)
+        cells = []
+        for r in a.ranges:
+            m = evaluate_map(P, G[seen[r]], gt_normals=N[seen[r]], gt_mesh=mesh,
+                             observed_positions=poses[:, :3, 3], max_range=r)
+            f = m.fscore
+            cells.append(f"{m.accuracy_median * 100:.2f} / {m.accuracy_p90 * 100:.1f} | "
+                         f"{f['5']:.3f} / {f['10']:.3f} / {f['20']:.3f} | {m.recall['10']:.3f}")
+        print(f"| {setting or 'defaults'} | {len(P)} | " + " | ".join(cells) + f" | {time.perf_counter() - t0:.0f} |",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
