@@ -95,15 +95,15 @@ def _left_right_consistent(disp: np.ndarray, disp_right: np.ndarray, max_diff: f
         return inside & (np.abs(disp - dr) <= max_diff)
 
 
-def effective_max_depth(camera: StereoCamera, cfg: MappingConfig) -> float:
+def effective_max_depth(camera: StereoCamera, cfg: MappingConfig, views: int | None = None) -> float:
     """Range of the keyframe clouds: `cfg.max_depth_m`, shortened to where the expected depth error
     of a map point reaches `cfg.max_depth_std_m`: z^2 * disparity_std_px / (fx * baseline) seen by
-    one keyframe, that over sqrt(n) where n = 2 * fusion_views + 1 keyframes agree on it (the
+    one keyframe, that over sqrt(n) where n `views` agree on it (default 2 * fusion_views + 1, the
     most `fused_keyframe_cloud` can gather, at about the same distance).
     Use it as the evaluation range (`evaluate_map(max_range=...)`)."""
     z = cfg.max_depth_m
     if cfg.max_depth_std_m is not None:
-        n = 2 * cfg.fusion_views + 1
+        n = 2 * cfg.fusion_views + 1 if views is None else views
         z = min(z, float(np.sqrt(cfg.max_depth_std_m * np.sqrt(n) * camera.fx * camera.baseline
                                  / cfg.disparity_std_px)))
     return z
@@ -112,11 +112,11 @@ def effective_max_depth(camera: StereoCamera, cfg: MappingConfig) -> float:
 def confident_mask(disparity: np.ndarray, camera: StereoCamera, cfg: MappingConfig,
                    left: np.ndarray | None = None, disparity_right: np.ndarray | None = None, *,
                    max_depth: float | None = None) -> np.ndarray:
-    """HxW bool: finite disparity >= min, depth in [min_depth, `max_depth` (default
-    effective_max_depth)], not at a depth edge, textured (when `left` is given) and left-right
-    consistent (when `disparity_right` is given)."""
+    """HxW bool: finite disparity >= min, depth in [min_depth, `max_depth` (default: the range of
+    one keyframe alone, effective_max_depth with one view)], not at a depth edge, textured (when
+    `left` is given) and left-right consistent (when `disparity_right` is given)."""
     disp = np.asarray(disparity, dtype=np.float32)
-    z_max = effective_max_depth(camera, cfg) if max_depth is None else max_depth
+    z_max = effective_max_depth(camera, cfg, views=1) if max_depth is None else max_depth
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = np.isfinite(disp) & (disp >= cfg.min_disparity_px)
         z = camera.fx * camera.baseline / np.where(ok, disp, np.nan)
@@ -188,6 +188,18 @@ def depth_view(left_rgb: np.ndarray, disparity: np.ndarray, T_w_c: np.ndarray, c
                      np.asarray(left_rgb) if keep_image else None)
 
 
+def _sample_bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray, cols: int = 1024) -> np.ndarray:
+    """(N,) bilinear samples of a float32 image at (u, v); NaN outside it or next to a NaN pixel.
+    The coordinates go to cv2.remap as rows of `cols` (it takes maps under 32767 pixels a side)."""
+    n = len(u)
+    rows = max(1, -(-n // cols))
+    pad = rows * cols - n
+    mu = np.pad(u.astype(np.float32), (0, pad), constant_values=-10.0).reshape(rows, cols)
+    mv = np.pad(v.astype(np.float32), (0, pad), constant_values=-10.0).reshape(rows, cols)
+    out = cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    return out.reshape(-1)[:n].astype(float)
+
+
 def _disparity_residuals(X_ref: np.ndarray, T_j_ref: np.ndarray, view: DepthView, camera: StereoCamera,
                          cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray]:
     """For reference-frame points (N,3) on their pixels' rays: the residual r = measured - predicted
@@ -201,8 +213,7 @@ def _disparity_residuals(X_ref: np.ndarray, T_j_ref: np.ndarray, view: DepthView
         u = (camera.fx * Xj[:, 0] / z + camera.cx).astype(np.float32)
         v = (camera.fy * Xj[:, 1] / z + camera.cy).astype(np.float32)
         u[~front] = -10.0
-        meas = cv2.remap(view.disparity, u.reshape(-1, 1), v.reshape(-1, 1), cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan")).reshape(-1).astype(float)
+        meas = _sample_bilinear(view.disparity, u, v)
         r = meas - fb / z
         g = (fb / ze - fb / z) / (X_ref[:, 2] * _DZ_REL)
     r[~front] = np.nan

@@ -15,15 +15,18 @@ class MappingConfig(BaseModel):
     pixel_stride: int = Field(2, ge=1)               # use every n-th pixel in u and v
     min_disparity_px: float = Field(1.0, gt=0)       # below: too far / unreliable
     min_depth_m: float = Field(0.3, ge=0)
-    max_depth_m: float = Field(12.0, gt=0)           # hard range limit of the map
+    max_depth_m: float = Field(20.0, gt=0)           # hard range limit of the map (trunks 15-20 m away)
     # and the expected depth error of a map point must stay below max_depth_std_m: one keyframe's
-    # z^2 * disparity_std / (fx * baseline) (8 m at the 480x300 BotanicGarden rig, 11.5 m at 960x600),
-    # or that fused over the neighbouring keyframes that agree (fusion_views); None = off
-    max_depth_std_m: float | None = Field(0.2, gt=0)
+    # z^2 * disparity_std / (fx * baseline), or that fused over the neighbouring keyframes that agree
+    # (fusion_views): up to 14.3 m at the 480x300 BotanicGarden rig (one keyframe: 7.1 m), 20 m at
+    # 960x600 (one: 10 m); 0.15 raised F@10cm within 15 m and kept the accuracy median
+    # (docs/experiments.md); None = off
+    max_depth_std_m: float | None = Field(0.15, gt=0)
     disparity_std_px: float = Field(0.25, gt=0)      # assumed disparity noise (SGBM, sub-pixel)
     # range model (mapping.cloud.fused_keyframe_cloud): each keyframe's depths are fitted to the
-    # disparities of this many keyframes before and after it that agree; 0 = one keyframe alone
-    fusion_views: int = Field(0, ge=0)
+    # disparities of this many keyframes before and after it that agree; 0 = one keyframe alone.
+    # 8 reached further than 4 at the same accuracy (docs/experiments.md)
+    fusion_views: int = Field(8, ge=0)
     fusion_max_disparity_diff_px: float = Field(1.0, gt=0)  # a neighbour agrees within this disparity
     max_disparity_step_px: float | None = Field(1.5, gt=0)  # reject pixels at depth edges (flying pixels); None = off
     min_texture: float | None = Field(2.0, ge=0)     # min grey-level std (0-255) in a 5x5 window; None = off

@@ -70,6 +70,14 @@ def test_fusion_averages_the_disparity_noise_of_the_agreeing_views():
     assert np.std(fused) < 0.5 * np.std(single) and abs(np.mean(fused)) < 0.01   # 9 views: 1/3 expected
 
 
+def test_fusion_of_more_pixels_than_a_remap_map_holds():
+    Z = 8.0                                                    # stride 1: 36000 pixels, over 32767
+    ref = _plane_view(Z, 0.0)
+    c = fused_keyframe_cloud(ref, [_plane_view(Z, 0.5)], CAM, _cfg(pixel_stride=1, max_depth_std_m=None))
+    assert len(c.points_c) > 30000
+    np.testing.assert_allclose(c.points_c[:, 2], Z, atol=1e-3)
+
+
 def test_a_view_that_sees_something_else_does_not_pull_the_depth():
     Z = 6.0
     ref = _plane_view(Z, 0.0)

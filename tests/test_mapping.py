@@ -75,13 +75,16 @@ def test_keyframe_cloud_keeps_only_confident_pixels_in_range():
 def test_keyframe_cloud_range_follows_the_expected_depth_error():
     from mapping.cloud import effective_max_depth
 
-    cfg = MappingConfig(max_depth_m=12.0, max_depth_std_m=0.2, disparity_std_px=0.25)
+    # one keyframe alone (tests/test_map_range.py: the range of depths fused over several)
+    cfg = MappingConfig(max_depth_m=12.0, max_depth_std_m=0.2, disparity_std_px=0.25, fusion_views=0)
     z_max = effective_max_depth(CAM, cfg)                          # sqrt(0.2 * 200 * 0.25 / 0.25)
     assert z_max == pytest.approx(np.sqrt(0.2 * CAM.fx * CAM.baseline / 0.25))
     assert effective_max_depth(CAM, cfg.model_copy(update={"max_depth_std_m": None})) == 12.0
     disp = np.full((CAM.height, CAM.width), CAM.fx * CAM.baseline / (z_max + 0.5), np.float32)
     assert len(keyframe_cloud(_textured(), disp, CAM, cfg).points_c) == 0
     assert len(keyframe_cloud(_textured(), disp, CAM, cfg.model_copy(update={"max_depth_std_m": None})).points_c) > 0
+    # keyframe_cloud is the single-keyframe rule whatever fusion_views says
+    assert len(keyframe_cloud(_textured(), disp, CAM, cfg.model_copy(update={"fusion_views": 8})).points_c) == 0
 
 
 def test_keyframe_cloud_drops_depth_edges_and_left_right_outliers():
