@@ -235,3 +235,109 @@ def test_synth_refuses_to_overwrite_a_sequence_unless_asked(tmp_path, capsys):
     assert len(err) == 1 and "sequence 's' is already there" in err[0] and "s.log" not in err[0]
     assert main(args[:-5] + ["--seed", "2", "--workers", "1", "--no-progress", "--overwrite"]) == 0
     assert (tmp_path / "s.meta.json").read_bytes() != meta and (tmp_path / "s.log").exists()
+
+
+# sha256 of frames 0 and 5 (blur 3) of `world` (ARGS, still_s 0.2), left then right, as rendered before
+# exposure jitter was remodelled and foliage could sway: without these conditions not one byte may change
+GOLDEN_IMAGES_SHA256 = "885de37e4429f0fcae34b8e06fd24dbf0d81ba750691db2a29938f00494cf8c9"
+
+
+def test_a_render_without_sway_or_jitter_is_unchanged(world):
+    h = hashlib.sha256()
+    for i in (0, 5):
+        left, right = world.render(i, blur=3 if i == 5 else 0)
+        h.update(left.tobytes())
+        h.update(right.tobytes())
+    assert h.hexdigest() == GOLDEN_IMAGES_SHA256
+    assert world.foliage_sway is None
+
+
+def _swaying_mask(world, hits, shape) -> np.ndarray:
+    m = np.zeros(len(hits.hit), bool)
+    m[hits.hit] = np.isin(hits.tri, world.foliage_sway.tri)
+    return m.reshape(shape)
+
+
+def test_sway_moves_pixels_over_time_only_where_foliage_is(monkeypatch):
+    """At a fixed camera pose, the depth changes between two times exactly where swaying foliage is
+    seen at one of them, and, leaving its moving shadows aside, so does the image (plus one pixel of
+    anti-aliased silhouette); a still world does not change with time."""
+    still = ForestWorld(ARGS["frames"], ARGS["trajectory"], ARGS["seed"], ARGS["scale"], still_s=0.2)
+    moving = ForestWorld(ARGS["frames"], ARGS["trajectory"], ARGS["seed"], ARGS["scale"], still_s=0.2, sway=1.0)
+    fs = moving.foliage_sway
+    assert fs.elements == fs.foliage > 10
+    assert np.all((fs.amplitude >= 0) & (fs.amplitude <= 0.15)) and fs.amplitude.max() > 0.04
+    assert np.all((fs.omega >= 2 * np.pi * 0.3) & (fs.omega <= 2 * np.pi * 1.2))
+    half = ForestWorld(ARGS["frames"], ARGS["trajectory"], ARGS["seed"], ARGS["scale"], sway=0.5).foliage_sway
+    assert 0.2 * fs.foliage < half.elements < 0.8 * fs.foliage and np.isin(half.tri, fs.tri).all()
+    T = moving.T_w_cam(6)
+    shape = (150, 240)
+    a, _ = still.render_linear(T, "left", 0.0)
+    b, _ = still.render_linear(T, "left", 0.7)
+    assert np.array_equal(a, b)
+    ha, hb = moving.cast(T, "left", 0.0), moving.cast(T, "left", 0.7)
+    foliage = _swaying_mask(moving, ha, shape) | _swaying_mask(moving, hb, shape)
+    assert 0.02 < foliage.mean() < 0.9
+    depth_changed = (ha.depth != hb.depth).reshape(shape)
+    assert depth_changed.sum() > 0.2 * foliage.sum()
+    assert not (depth_changed & ~foliage).any()
+    # no moving shadows: the sun test sees the static scene only
+    caster = moving._caster
+    monkeypatch.setattr(caster, "test_occlusions", lambda rays, t, moving_only=False: (
+        np.zeros(len(rays), bool) if moving_only else caster.static.test_occlusions(
+            __import__("open3d").core.Tensor(np.ascontiguousarray(rays, np.float32))).numpy()))
+    a, _ = moving.render_linear(T, "left", 0.0)
+    b, _ = moving.render_linear(T, "left", 0.7)
+    changed = np.abs(a - b).max(axis=2) > 1e-6
+    near = cv2.dilate(foliage.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    # a silhouette pixel's sub-pixel rays may catch a sliver of swaying foliage no pixel centre sees
+    silhouette = np.zeros(foliage.size, bool)
+    for h in (ha, hb):
+        silhouette[moving._edge_pixels(h, shape)] = True
+    assert changed.sum() > 0.2 * foliage.sum()
+    assert not (changed & ~near & ~silhouette.reshape(shape)).any()
+    assert (changed & ~near).sum() < 0.01 * changed.sum()
+
+
+def test_exposure_jitter_gains_have_the_stated_statistics(world):
+    """log gain = G n + G/4 n_cam: both cameras' log gains have std sqrt(G^2 + G^2/16), their
+    difference G/4 sqrt(2), mean 0; G = 0 is gain 1; the rendered images follow the gain."""
+    G = 0.2
+    lg = np.log(np.array([world.exposure_gains(i, G) for i in range(4000)]))
+    assert world.exposure_gains(3, 0.0) == (1.0, 1.0)
+    assert np.abs(lg.mean(axis=0)).max() < 0.015
+    np.testing.assert_allclose(lg.std(axis=0), np.hypot(G, G / 4), rtol=0.05)
+    assert abs(np.std(lg[:, 0] - lg[:, 1]) - G / 4 * np.sqrt(2)) < 0.05 * G / 4 * np.sqrt(2)
+    assert lg[:, 0].std() > 2.5 * (lg[:, 0] - lg[:, 1]).std()              # mostly shared
+    i = 5
+    gains = world.exposure_gains(i, G)
+    plain = world.render(i, noise_dn=0.0)
+    jit = world.render(i, exposure_jitter=G, noise_dn=0.0)
+    for cam in range(2):
+        p, j = plain[cam].astype(np.float64), jit[cam].astype(np.float64)
+        mid = (p > 30) & (p < 120) & (j > 30) & (j < 200)            # away from the highlight roll-off
+        assert mid.mean() > 0.2
+        # 8-bit ~ (gain x linear)^(1/2.2)
+        assert abs(np.median(np.log(j[mid] / p[mid])) - np.log(gains[cam]) / 2.2) < 0.02, (cam, gains)
+
+
+def test_sway_and_jitter_are_recorded_and_the_scan_leaves_the_moving_foliage_out(tmp_path, runs):
+    import open3d as o3d
+
+    res = synthesize(tmp_path, "dyn", **ARGS, **OPTS, sway=1.0, exposure_jitter=0.2)
+    meta = json.loads(res["meta_file"].read_text())
+    assert meta["sway"] == 1.0 and meta["exposure_jitter"] == 0.2
+    assert meta["sway_elements"]["swaying"] == meta["sway_elements"]["foliage"] > 0
+    still_meta = json.loads(runs[0]["meta_file"].read_text())
+    assert still_meta["sway"] == 0.0 and still_meta["sway_elements"]["swaying"] == 0
+    world = ForestWorld(ARGS["frames"], ARGS["trajectory"], ARGS["seed"], ARGS["scale"], sway=1.0)
+    fs = world.foliage_sway
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(fs.rest.astype(np.float32)), o3d.core.Tensor(fs.faces.astype(np.uint32)))
+
+    def on_foliage(path) -> int:
+        pts = np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32)
+        return int((rc.compute_distance(o3d.core.Tensor(pts)).numpy() < 0.002).sum())
+
+    still_on, dyn_on = on_foliage(runs[0]["gt_map"]), on_foliage(res["gt_map"])
+    assert still_on > 300 and dyn_on < 0.02 * still_on, (still_on, dyn_on)

@@ -151,7 +151,7 @@ def _truth_report(d: dict, be) -> None:
         raise SystemExit(f"--truth needs a synthetic bag ({d['bag']} has no .meta.json beside it)")
     calib = default_calibration(meta["scale"])
     world = ForestWorld(meta["frames"], meta["trajectory"], seed=meta["seed"], scale=meta["scale"],
-                        calibration=calib, still_s=meta.get("still_s", 1.0))
+                        calibration=calib, still_s=meta.get("still_s", 1.0), sway=meta.get("sway", 0.0))
     cam = d["calibration"].rectified_camera
     T_lr = calib.T_left_rectleft
     frame_of = {kf.id: kf.frame_index for kf in d["keyframes"]}
@@ -163,7 +163,7 @@ def _truth_report(d: dict, be) -> None:
     for a_kf, lms in by_anchor.items():
         first = [tracks.observations(lm)[a_kf] for lm in lms]
         rays = np.array([[(o.uL - cam.cx) / cam.fx, (o.v - cam.cy) / cam.fy, 1.0] for o in first])
-        z = world.ray_depth(world.T_w_cam(frame_of[a_kf], "left"), rays @ T_lr[:3, :3].T)
+        z = world.ray_depth(world.T_w_cam(frame_of[a_kf], "left"), rays @ T_lr[:3, :3].T, world.time_s(frame_of[a_kf]))
         T_a = world.T_w_cam(frame_of[a_kf], "left") @ T_lr
         for lm, ray, zz in zip(lms, rays, z):
             if not np.isfinite(zz):

@@ -27,7 +27,8 @@ def _synthesize_atomic(args: argparse.Namespace) -> dict:
     staging = out.parent / f".{out.name}.{args.name}"
     with output_folder(staging, overwrite=True, command="synth") as tmp:
         res = synthesize(tmp, args.name, args.frames, args.trajectory, args.seed, args.scale,
-                         blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress,
+                         blur=args.blur, exposure_jitter=args.exposure_jitter, sway=args.sway,
+                         progress=not args.no_progress,
                          workers=args.workers)
         try:
             out.mkdir(parents=True, exist_ok=True)
@@ -75,7 +76,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--blur", type=int, default=0, metavar="K",
                    help="horizontal motion blur kernel size applied to both images (default 0 = none)")
     p.add_argument("--exposure-jitter", type=float, default=0.0, metavar="G",
-                   help="per-frame auto-exposure gain in [1-G, 1+G], slightly different per camera (default 0)")
+                   help="per-frame exposure gain exp(G n + G/4 n_cam): n shared by both cameras, n_cam per "
+                        "camera, standard normal (default 0 = none)")
+    p.add_argument("--sway", type=float, default=0.0, metavar="F",
+                   help="share F of the foliage (bushes, crown clumps) that sways 4-15 cm at 0.3-1.2 Hz; the "
+                        "ground-truth scan leaves it out (default 0 = still)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes rendering frames (default: one per CPU core); the bytes do not depend on it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -17,6 +17,7 @@ import numpy as np
 from forestslam.datasets.calibration import PinholeCamera, StereoCalibration
 from forestslam.datasets.synth import scene as sc
 from forestslam.datasets.synth.path import RobotPath, body_poses, speed_profile
+from forestslam.datasets.synth.sway import FoliageSway, SceneCaster
 from forestslam.datasets.synth.textures import TextureSet, triplanar
 
 log = logging.getLogger(__name__)
@@ -143,9 +144,12 @@ class ForestWorld:
 
     def __init__(self, frames: int, trajectory: str = "loop", seed: int = 0, scale: float = 0.5, *,
                  still_s: float = 1.0, speed: float = 1.0, fps: float = FPS, nthreads: int = 0,
-                 calibration: StereoCalibration | None = None) -> None:
+                 calibration: StereoCalibration | None = None, sway: float = 0.0) -> None:
         if frames < 1:
             raise ValueError(f"frames must be >= 1, got {frames}")
+        if not 0.0 <= sway <= 1.0:
+            raise ValueError(f"sway (share of the foliage that sways) must be in [0, 1], got {sway}")
+        self.sway_share = float(sway)
         self.frames = int(frames)
         self.kind = trajectory
         self.seed = int(seed)
@@ -199,7 +203,10 @@ class ForestWorld:
             du = np.gradient(g, axis=1).reshape(-1, 3) if pin.width > 1 else np.zeros_like(r)
             dv = np.gradient(g, axis=0).reshape(-1, 3) if pin.height > 1 else np.zeros_like(r)
             self._ray_grad[cam] = (du.astype(np.float32), dv.astype(np.float32))
-        self._rc = self._scene.raycasting_scene(self._nthreads)
+        self._sway = FoliageSway.build(self._scene, self.sway_share, np.random.default_rng([self.seed, 9]))
+        self._caster = SceneCaster(self._scene, self._sway, self._nthreads)
+        self._rc = self._caster.static      # the static triangles (all of them without a sway)
+        # the ground's shadow map holds the static scene's shadows; swaying foliage casts its own per frame
         self._shadow = GroundShadow(self._scene, self._rc, self.sun_dir)
         log.info("synthetic forest: %s, path %.1f m", self._scene.counts, self.path_length_m)
 
@@ -213,6 +220,16 @@ class ForestWorld:
         self._build()
         return self._textures
 
+    @property
+    def foliage_sway(self) -> FoliageSway | None:
+        """The swaying foliage (None without a sway)."""
+        self._build()
+        return self._sway
+
+    def time_s(self, i: int) -> float:
+        """Time of frame i since the start (the swaying foliage's clock)."""
+        return float(self.stamps[i] - START_STAMP_S)
+
     # --- geometry --------------------------------------------------------------------------
     def camera(self, camera: str) -> PinholeCamera:
         return self.calibration.left if camera == "left" else self.calibration.right
@@ -222,47 +239,46 @@ class ForestWorld:
             raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
         return (self.T_w_left if camera == "left" else self.T_w_right)[i]
 
-    def cast(self, T_w_c: np.ndarray, camera: str = "left") -> Hits:
-        """Cast the rays of every raw pixel of `camera` placed at T_w_c."""
+    def cast(self, T_w_c: np.ndarray, camera: str = "left", t_s: float | None = None) -> Hits:
+        """Cast the rays of every raw pixel of `camera` placed at T_w_c, the foliage swayed to
+        time `t_s` (None: at rest)."""
         self._build()
         rays_c, norm = self._rays[camera]
-        return self._cast(T_w_c, rays_c, norm)
+        return self._cast(T_w_c, rays_c, norm, t_s)
 
-    def _cast(self, T_w_c: np.ndarray, rays_c: np.ndarray, norm: np.ndarray) -> Hits:
+    def _cast(self, T_w_c: np.ndarray, rays_c: np.ndarray, norm: np.ndarray, t_s: float | None = None) -> Hits:
         """Cast camera-frame rays (N,3) float32 with z = 1 (lengths `norm`) from a camera at T_w_c."""
-        import open3d as o3d
-
         R = T_w_c[:3, :3].astype(np.float32)
         rays = np.empty((len(rays_c), 6), np.float32)
         rays[:, :3] = T_w_c[:3, 3]
         # R @ (x, y, 1) per ray, written as broadcasts (much faster than a (N,3)x(3,3) matmul)
         rays[:, 3:] = rays_c[:, 0:1] * R[:, 0] + rays_c[:, 1:2] * R[:, 1] + R[:, 2]
-        res = self._rc.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t = res["t_hit"].numpy()
+        res = self._caster.cast_rays(rays, t_s)
+        t = res["t_hit"]
         hit = np.isfinite(t)
-        tri = res["primitive_ids"].numpy()[hit].astype(np.int64)
-        bary = res["primitive_uvs"].numpy()[hit]
+        tri = res["primitive_ids"][hit].astype(np.int64)
+        bary = res["primitive_uvs"][hit]
         d_hit = rays[hit, 3:]
         th = t[hit]
         p = rays[hit, :3] + d_hit * th[:, None]
         return Hits(t, hit, p, tri, bary, th * norm[hit], d_hit / norm[hit, None], rays[:, 3:], norm)
 
-    def ray_depth(self, T_w_c: np.ndarray, rays_c: np.ndarray) -> np.ndarray:
+    def ray_depth(self, T_w_c: np.ndarray, rays_c: np.ndarray, t_s: float | None = None) -> np.ndarray:
         """Ray parameter t where camera-frame rays (N,3) from a camera at T_w_c first hit the scene
-        (inf where nothing is hit); for rays with z = 1, t is the z-depth."""
-        import open3d as o3d
-
+        (foliage swayed to time `t_s`; None: at rest), inf where nothing is hit; for rays with
+        z = 1, t is the z-depth."""
         self._build()
         d = np.asarray(rays_c, dtype=np.float64).reshape(-1, 3) @ T_w_c[:3, :3].T
         rays = np.empty((len(d), 6), np.float32)
         rays[:, :3] = T_w_c[:3, 3]
         rays[:, 3:] = d
-        return self._rc.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy().astype(np.float64)
+        return self._caster.cast_rays(rays, t_s)["t_hit"].astype(np.float64)
 
     def depth(self, i: int, camera: str = "left") -> np.ndarray:
-        """(H,W) float32 z-depth (metres, camera frame) of the raw pixels of frame i; inf for sky."""
+        """(H,W) float32 z-depth (metres, camera frame) of the raw pixels of frame i (at its
+        time); inf for sky."""
         cam = self.camera(camera)
-        h = self.cast(self.T_w_cam(i, camera), camera)
+        h = self.cast(self.T_w_cam(i, camera), camera, self.time_s(i))
         return h.depth.reshape(cam.height, cam.width)
 
     # --- shading ---------------------------------------------------------------------------
@@ -335,30 +351,48 @@ class ForestWorld:
         return out
 
     def lit(self, p: np.ndarray, n: np.ndarray, tri: np.ndarray, bary: np.ndarray, footprint: np.ndarray,
-            view_dir: np.ndarray | None = None) -> np.ndarray:
-        """(M,3) linear radiance: albedo x (sky ambient + sun with cast shadows)."""
-        import open3d as o3d
-
+            view_dir: np.ndarray | None = None, t_s: float | None = None) -> np.ndarray:
+        """(M,3) linear radiance: albedo x (sky ambient + sun with cast shadows), the foliage
+        swayed to time `t_s` (None: at rest; its textures move with it)."""
         if view_dir is not None:  # shade the side facing the camera (thin caps, back faces)
             flip = np.einsum("ij,ij->i", n, view_dir) > 0
             n = np.where(flip[:, None], -n, n)
-        alb = self.albedo(p, n, tri, bary, footprint)
+        alb = self.albedo(self._texture_points(p, tri, bary), n, tri, bary, footprint)
         ndl = n @ self.sun_dir.astype(np.float32)
         vis = np.zeros(len(p), np.float32)
         ground = self.scene.material[tri] == sc.GROUND
         if np.any(ground):
             vis[ground] = self._shadow(p[ground])
+            if self._sway is not None:      # the swaying foliage's own, moving shadows
+                o = p[ground] + np.float32(0.05) * self.sun_dir.astype(np.float32)
+                rays = np.concatenate([o, np.broadcast_to(self.sun_dir, o.shape)], axis=1).astype(np.float32)
+                vis[ground] *= ~self._caster.test_occlusions(rays, t_s, moving_only=True)
         other = (ndl > 0) & ~ground
         if np.any(other):
             o = p[other] + 0.02 * n[other]
             rays = np.concatenate([o, np.broadcast_to(self.sun_dir, o.shape)], axis=1).astype(np.float32)
-            occ = self._rc.test_occlusions(o3d.core.Tensor(rays)).numpy()
+            occ = self._caster.test_occlusions(rays, t_s)
             vis[other] = np.where(occ, 0.0, 1.0)
         sun = (np.maximum(ndl, 0.0) * vis)[:, None] * SUN_RGB
         amb = (0.55 + 0.45 * n[:, 2])[:, None] * AMBIENT_RGB
         return alb * (amb + sun)
 
-    def _radiance(self, h: Hits, fx: float) -> np.ndarray:
+    def _texture_points(self, p: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Where the world-fixed textures are looked up for surface points p: p itself, and for a
+        point on swaying foliage its rest position (the texture moves with the leaves)."""
+        if self._sway is None:
+            return p
+        moving = np.flatnonzero(self._caster.is_swaying(tri))
+        if not len(moving):
+            return p
+        V = self._scene.vertices
+        F = self._faces[tri[moving]]
+        b = bary[moving].astype(np.float64)
+        q = p.copy()
+        q[moving] = (1 - b[:, 0:1] - b[:, 1:2]) * V[F[:, 0]] + b[:, 0:1] * V[F[:, 1]] + b[:, 1:2] * V[F[:, 2]]
+        return q
+
+    def _radiance(self, h: Hits, fx: float, t_s: float | None = None) -> np.ndarray:
         """(N,3) float32 linear radiance along the rays of `h`: shaded surface with fog, or sky."""
         elev = np.clip(h.rays_w[:, 2] / h.ray_norm, 0.0, 1.0) ** 0.6
         img = SKY_HORIZON[None] + (SKY_ZENITH - SKY_HORIZON)[None] * elev[:, None]
@@ -366,7 +400,7 @@ class ForestWorld:
             n = self._normals(h.tri, h.bary)
             cos = np.abs(np.einsum("ij,ij->i", n, h.view_w))
             footprint = h.dist * np.float32(1.0 / fx) / np.sqrt(np.maximum(cos, 0.1))
-            col = self.lit(h.points_w, n, h.tri, h.bary, footprint, view_dir=h.view_w)
+            col = self.lit(h.points_w, n, h.tri, h.bary, footprint, view_dir=h.view_w, t_s=t_s)
             fog = np.exp(h.dist * np.float32(-1.0 / FOG_M))[:, None]
             img[h.hit] = col * fog + SKY_HORIZON[None] * (1 - fog)
         return img
@@ -386,8 +420,10 @@ class ForestWorld:
             edge[b] |= e
         return np.flatnonzero(edge)
 
-    def render_linear(self, T_w_c: np.ndarray, camera: str = "left") -> tuple[np.ndarray, np.ndarray]:
-        """(H,W,3) float32 linear radiance and (H,W) depth of `camera` placed at T_w_c.
+    def render_linear(self, T_w_c: np.ndarray, camera: str = "left",
+                      t_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(H,W,3) float32 linear radiance and (H,W) depth of `camera` placed at T_w_c, the
+        foliage swayed to time `t_s` (None: at rest).
 
         One ray per pixel centre; pixels on silhouettes are the mean of the centre and two more
         sub-pixel rays (softer stair steps, as a real pixel integrates an edge; tests use the
@@ -395,8 +431,8 @@ class ForestWorld:
         self._build()
         cam = self.camera(camera)
         rays_c, norm = self._rays[camera]
-        h = self._cast(T_w_c, rays_c, norm)
-        img = self._radiance(h, cam.K[0, 0])
+        h = self._cast(T_w_c, rays_c, norm, t_s)
+        img = self._radiance(h, cam.K[0, 0], t_s)
         edge = self._edge_pixels(h, (cam.height, cam.width))
         if len(edge):
             du, dv = self._ray_grad[camera]
@@ -404,21 +440,30 @@ class ForestWorld:
             for ox, oy in _EDGE_SUBPIXELS:
                 sub = rays_c[edge] + np.float32(ox) * du[edge] + np.float32(oy) * dv[edge]
                 sub[:, 2] = 1.0
-                acc += self._radiance(self._cast(T_w_c, sub, np.sqrt(np.einsum("ij,ij->i", sub, sub))), cam.K[0, 0])
+                sub_norm = np.sqrt(np.einsum("ij,ij->i", sub, sub))
+                acc += self._radiance(self._cast(T_w_c, sub, sub_norm, t_s), cam.K[0, 0], t_s)
             img[edge] = acc * np.float32(1.0 / (1 + len(_EDGE_SUBPIXELS)))
         return img.reshape(cam.height, cam.width, 3), h.depth.reshape(cam.height, cam.width)
 
+    def exposure_gains(self, i: int, exposure_jitter: float) -> tuple[float, float]:
+        """(left, right) exposure gains of frame i: exp(G n + G/4 n_cam) with n shared by both
+        cameras and n_cam per camera, standard normal, drawn per frame from (seed, i); 1 for G = 0."""
+        if exposure_jitter <= 0:
+            return 1.0, 1.0
+        n = np.random.default_rng([self.seed, 8, int(i)]).standard_normal(3)
+        g = float(exposure_jitter)
+        return float(np.exp(g * n[0] + 0.25 * g * n[1])), float(np.exp(g * n[0] + 0.25 * g * n[2]))
+
     def render(self, i: int, blur: int = 0, exposure_jitter: float = 0.0,
                noise_dn: float = NOISE_DN) -> tuple[np.ndarray, np.ndarray]:
-        """Raw (distorted) RGB uint8 stereo pair of frame i; exposure, blur and noise are seeded by
-        (seed, i), so a frame is the same whatever else is rendered."""
+        """Raw (distorted) RGB uint8 stereo pair of frame i, both cameras at the frame's time (the
+        swaying foliage); exposure (`exposure_gains`), blur and noise are seeded by (seed, i), so a
+        frame is the same whatever else is rendered."""
         rng = np.random.default_rng([self.seed, 1, int(i)])
-        g = 1.0 + exposure_jitter * rng.uniform(-1.0, 1.0)
-        gains = [np.clip(g * (1.0 + 0.2 * exposure_jitter * rng.uniform(-1.0, 1.0)),
-                         1 - exposure_jitter, 1 + exposure_jitter) for _ in range(2)]
+        rng.random(3)           # the draws of the earlier uniform exposure model: the noise keeps its bytes
         out = []
-        for camera, gain in zip(("left", "right"), gains):
-            lin, _ = self.render_linear(self.T_w_cam(i, camera), camera)
+        for camera, gain in zip(("left", "right"), self.exposure_gains(i, exposure_jitter)):
+            lin, _ = self.render_linear(self.T_w_cam(i, camera), camera, self.time_s(i))
             out.append(self.to_8bit(lin, gain, blur, noise_dn, rng))
         return out[0], out[1]
 
@@ -453,6 +498,8 @@ class ForestWorld:
         tree = cKDTree(path_xy)
         cen = V[F].mean(axis=1)
         near = tree.query(cen[:, :2], distance_upper_bound=radius + 2.0)[0] < radius + 2.0
+        if self._sway is not None:      # the moving foliage is no ground truth
+            near[self._sway.tri] = False
         tri_ids = np.nonzero(near)[0]
         a, b, c = V[F[tri_ids, 0]], V[F[tri_ids, 1]], V[F[tri_ids, 2]]
         area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
@@ -491,15 +538,13 @@ class ForestWorld:
     def _inside_objects(self, p: np.ndarray, n: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
         """(N,) bool: surface points enclosed by another (closed) object, e.g. ground under a bush
         or a trunk's top inside its crown: a ray along the normal meets the inside of a surface."""
-        import open3d as o3d
-
         out = np.zeros(len(p), bool)
         for s in range(0, len(p), chunk):
             nn = n[s:s + chunk].astype(np.float64)
             rays = np.concatenate([p[s:s + chunk] + 0.01 * nn, nn], axis=1).astype(np.float32)
-            res = self._rc.cast_rays(o3d.core.Tensor.from_numpy(rays))
-            t = res["t_hit"].numpy()
-            back = np.einsum("ij,ij->i", res["primitive_normals"].numpy(), nn) > 0
+            res = self._caster.cast_rays(rays, None)
+            t = res["t_hit"]
+            back = np.einsum("ij,ij->i", res["primitive_normals"], nn) > 0
             out[s:s + chunk] = np.isfinite(t) & (t < 10.0) & back
         return out
 

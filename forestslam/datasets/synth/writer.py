@@ -81,24 +81,28 @@ def write_point_cloud_ply(path: str | os.PathLike, points: np.ndarray, colors_u8
 
 def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: str = "loop", seed: int = 0,
                scale: float = 0.5, blur: int = 0, exposure_jitter: float = 0.0, progress: bool = True, *,
-               still_s: float = 1.0, map_spacing: float = 0.05, map_radius: float = 15.0,
+               sway: float = 0.0, still_s: float = 1.0, map_spacing: float = 0.05, map_radius: float = 15.0,
                map_max_height: float = 8.0, nthreads: int = 0, workers: int = 1) -> dict[str, Any]:
     """Render `frames` stereo pairs of a synthetic forest and write the sequence files (see module doc).
 
     `still_s` (stationary start), `map_*` (ground-truth scan density, reach and height)
-    and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks; `workers` > 1 renders
+    and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks; `exposure_jitter` G gives
+    every frame the gains exp(G n + G/4 n_cam) (n shared by the cameras, n_cam per camera, standard
+    normal), `sway` is the share of the foliage elements that sway (sway.py; the ground-truth scan
+    leaves them out); `workers` > 1 renders
     the frames in that many processes (the shading is single-threaded numpy). Returns the written
     paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `meta_file`) and the metadata (`meta`)."""
     from forestslam.config import load_config
     from forestslam.paths import config_path
 
-    _check_arguments(frames, trajectory, blur, exposure_jitter)
+    _check_arguments(frames, trajectory, blur, exposure_jitter, sway)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dataset = load_config(config_path("botanic_garden.yaml")).dataset
 
     t_start = time.perf_counter()
-    world_args, world_kwargs = (frames, trajectory, seed, scale), {"still_s": still_s, "nthreads": nthreads}
+    world_args = (frames, trajectory, seed, scale)
+    world_kwargs = {"still_s": still_s, "nthreads": nthreads, "sway": sway}
     world = ForestWorld(*world_args, **world_kwargs)
     world.scene  # noqa: B018 -- build the scene now, for the timing below
     t_world = time.perf_counter() - t_start
@@ -118,15 +122,15 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     gt_map = {"points": int(len(points)), "spacing_m": float(map_spacing), "radius_m": float(map_radius),
               "max_height_m": float(map_max_height)}
     meta = _metadata(world, dataset, paths, counts, gt_map, name=name, frames=frames, trajectory=trajectory,
-                     seed=seed, scale=scale, blur=blur, exposure_jitter=exposure_jitter, still_s=still_s)
+                     seed=seed, scale=scale, blur=blur, exposure_jitter=exposure_jitter, sway=sway, still_s=still_s)
     write_text_atomic(paths["meta_file"], json.dumps(meta, indent=2) + "\n")
     log.info("synthetic %s: %d frames in %.1f s (%.3f s/frame; world %.1f s, scan %.1f s), path %.1f m, %s",
              name, frames, t_render, t_render / frames, t_world, t_map, world.path_length_m, paths["bag"])
     return {**paths, "meta": meta, "timing_s": {"world": t_world, "gt_map": t_map, "frames": t_render}}
 
 
-def _check_arguments(frames: int, trajectory: str, blur: int, exposure_jitter: float) -> None:
-    """ValueError for a trajectory kind, frame count, exposure jitter or blur kernel out of range."""
+def _check_arguments(frames: int, trajectory: str, blur: int, exposure_jitter: float, sway: float = 0.0) -> None:
+    """ValueError for a trajectory kind, frame count, exposure jitter, sway share or blur kernel out of range."""
     if trajectory not in KINDS:
         raise ValueError(f"trajectory must be one of {', '.join(KINDS)}, got {trajectory!r}")
     if frames < 1:
@@ -135,6 +139,8 @@ def _check_arguments(frames: int, trajectory: str, blur: int, exposure_jitter: f
         raise ValueError(f"exposure jitter must be in [0, 1), got {exposure_jitter}")
     if blur < 0:
         raise ValueError(f"blur kernel size must be >= 0, got {blur}")
+    if not 0.0 <= sway <= 1.0:
+        raise ValueError(f"sway (share of the foliage that sways) must be in [0, 1], got {sway}")
 
 
 def _write_trajectories_and_calibration(world: ForestWorld, paths: dict[str, Path], trajectory: str, seed: int,
@@ -170,9 +176,12 @@ def _write_bag(path: Path, world: ForestWorld, images, dataset) -> dict[str, int
 
 def _metadata(world: ForestWorld, dataset, paths: dict[str, Path], counts: dict[str, int], gt_map: dict, *,
               name: str, frames: int, trajectory: str, seed: int, scale: float, blur: int, exposure_jitter: float,
-              still_s: float) -> dict[str, Any]:
+              sway: float, still_s: float) -> dict[str, Any]:
     """The contents of `<name>.meta.json`."""
+    from forestslam.datasets.synth.sway import AMPLITUDE_M, FREQUENCY_HZ, foliage_objects
+
     w, h = world.calibration.image_size
+    fs = world.foliage_sway
     return {
         "generator": GENERATOR,
         "name": name,
@@ -184,6 +193,11 @@ def _metadata(world: ForestWorld, dataset, paths: dict[str, Path], counts: dict[
         "image_size": [int(w), int(h)],
         "blur": int(blur),
         "exposure_jitter": float(exposure_jitter),
+        "exposure_model": "gain exp(G n + G/4 n_cam) per frame, n shared by both cameras, n_cam per camera, N(0,1)",
+        "sway": float(sway),
+        "sway_elements": {"swaying": 0 if fs is None else fs.elements,
+                          "foliage": int(len(foliage_objects(world.scene))),
+                          "amplitude_m": list(AMPLITUDE_M), "frequency_hz": list(FREQUENCY_HZ)},
         "start_stamp_s": float(world.stamps[0]),
         "duration_s": float(world.stamps[-1] - world.stamps[0]),
         "still_s": float(still_s),
