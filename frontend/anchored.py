@@ -166,6 +166,29 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
     return np.where(ok[:, None], p, uv_init), ok
 
 
+def track_patches(ref: np.ndarray, cur: np.ndarray, uv_ref: np.ndarray, uv_init: np.ndarray, window_px: int = 11,
+                  max_px: float = 2.0, iterations: int = 30, eps_px: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N,2) in `cur` of the `ref` patches around `uv_ref`: `track_warped` with the
+    identity warp (translation-only Lucas-Kanade from `uv_init`), each patch's gain and bias
+    estimated with it, so a change of exposure between the images moves nothing. Returns (uv, ok)
+    as `track_warped`, with no correlation threshold (the callers gate on geometry)."""
+    uv_init = np.asarray(uv_init, np.float64).reshape(-1, 2)
+    J = np.broadcast_to(np.eye(2), (len(uv_init), 2, 2))
+    return track_warped(ref, cur, np.asarray(uv_ref, np.float64).reshape(-1, 2), uv_init, J, window_px,
+                        iterations, eps_px, max_px, min_ncc=-1.0)
+
+
+def photometric_normalised(grey: np.ndarray, mean: float = 128.0, std: float = 48.0) -> np.ndarray:
+    """uint8 `grey` mapped affinely to the given mean and standard deviation (clipped to 0..255):
+    an exposure change between two images becomes (nearly) none."""
+    g = np.asarray(grey, np.float32)
+    s = float(g.std())
+    if not np.isfinite(s) or s < 1e-6:
+        return np.asarray(grey, np.uint8)
+    out = (g - np.float32(g.mean())) * np.float32(std / s) + np.float32(mean)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
 def _sample(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear samples (N,P) of a float32 grey image at positions (N,P,2); NaN outside."""
     n, m = pts.shape[:2]

@@ -13,7 +13,7 @@ import logging
 import cv2
 import numpy as np
 
-from frontend.anchored import disparity_planes, track_warped
+from frontend.anchored import disparity_planes, track_patches, track_warped
 from frontend.config import StereoConfig
 from frontend.geometry import back_project
 from frontend.types import Features, Matches, StereoCamera, StereoPoints
@@ -76,6 +76,7 @@ class StereoMatcher:
         gl, gr = grey_image(left), grey_image(right)
         if gl.shape != gr.shape:
             raise ValueError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
+        gr = self.match_exposure(gl, gr)
         pad = self.cfg.num_disparities + self.cfg.min_disparity if self.cfg.pad_left else 0
         if pad > 0:
             gl = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
@@ -93,6 +94,20 @@ class StereoMatcher:
             invalid |= disp > u
         disp[invalid] = np.nan
         return disp
+
+    def match_exposure(self, gl: np.ndarray, gr: np.ndarray) -> np.ndarray:
+        """The right grey image mapped affinely onto the left's mean and contrast (SGBM's cost
+        compares raw intensities; the cameras' gains differ from frame to frame). The statistics
+        leave out the strips one camera sees and the other does not (half the disparity range)."""
+        strip = min(self.cfg.num_disparities // 2, gl.shape[1] // 4)
+        a = gl[:, strip:].astype(np.float32)
+        b = gr[:, : gr.shape[1] - strip].astype(np.float32)
+        sa, sb = float(a.std()), float(b.std())
+        if not (np.isfinite(sa) and np.isfinite(sb)) or sa < 1e-6 or sb < 1e-6:
+            return gr
+        gain = sa / sb
+        out = (gr.astype(np.float32) - np.float32(b.mean())) * np.float32(gain) + np.float32(a.mean())
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
     def points_from_disparity(self, features: Features, disparity: np.ndarray, left: np.ndarray | None = None,
                               right: np.ndarray | None = None) -> StereoPoints:
@@ -152,18 +167,13 @@ class StereoMatcher:
         return out
 
     def _refine(self, gl: np.ndarray, gr: np.ndarray, uv: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Disparities refined by Lucas-Kanade from (u - d, v) in the right image; a keypoint whose
-        track fails, leaves its row by 0.5 px or moves by more than 1 px keeps the SGBM value."""
-        p0 = uv.astype(np.float32).reshape(-1, 1, 2)
-        p1 = p0.copy()
-        p1[:, 0, 0] -= d.astype(np.float32)
-        w = int(self.cfg.refine_window_px)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(gl, gr, p0, p1, winSize=(w, w), maxLevel=0,
-                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
-        p1 = p1.reshape(-1, 2).astype(np.float64)
+        """Disparities refined by Lucas-Kanade from (u - d, v) in the right image, each patch's
+        gain and bias estimated along (the cameras' exposures differ); a keypoint whose track
+        fails, leaves its row by 0.5 px or moves by more than 1 px keeps the SGBM value."""
+        start = np.column_stack([uv[:, 0] - d, uv[:, 1]])
+        p1, ok = track_patches(gl, gr, uv, start, int(self.cfg.refine_window_px), max_px=np.inf)
         d_ref = uv[:, 0] - p1[:, 0]
-        ok = st.reshape(-1).astype(bool) & (np.abs(p1[:, 1] - uv[:, 1]) < 0.5) & (np.abs(d_ref - d) < 1.0)
+        ok &= (np.abs(p1[:, 1] - uv[:, 1]) < 0.5) & (np.abs(d_ref - d) < 1.0)
         return np.where(ok, d_ref, d)
 
     def _refine_sheared(self, gl: np.ndarray, gr: np.ndarray, uv: np.ndarray, d: np.ndarray,

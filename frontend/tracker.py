@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from frontend.anchored import disparity_planes, plane_affines, track_warped
+from frontend.anchored import disparity_planes, photometric_normalised, plane_affines, track_patches, track_warped
 from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
 from frontend.degrade import apply_degradation
 from frontend.geometry import back_project, fundamental_from_pose, inv_T, make_T, rotation_angle_deg
@@ -129,8 +129,9 @@ def _sampson_px(T_c_ref: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray, K: 
 
 def refine_tracks(ref_grey: np.ndarray, cur_grey: np.ndarray, uv_ref: np.ndarray, uv_cur: np.ndarray,
                   window_px: int = 11, max_px: float = 2.0) -> np.ndarray:
-    """(N,2) current positions of matched keypoints refined by pyramidal Lucas-Kanade tracking of
-    each reference keypoint's patch, started at the matcher's position.
+    """(N,2) current positions of matched keypoints refined by Lucas-Kanade tracking of each
+    reference keypoint's patch, started at the matcher's position, with the patch's gain and bias
+    estimated along (frontend.anchored.track_patches: exposure changes do not move a track).
 
     A detector puts a keypoint where its response peaks, and that peak moves on the surface as the
     viewpoint changes; the tracked patch centre stays on the surface point the reference's depth
@@ -138,16 +139,8 @@ def refine_tracks(ref_grey: np.ndarray, cur_grey: np.ndarray, uv_ref: np.ndarray
     uv_cur = np.asarray(uv_cur, np.float64)
     if len(uv_cur) == 0:
         return uv_cur.reshape(0, 2).copy()
-    p0 = np.asarray(uv_ref, np.float32).reshape(-1, 1, 2)
-    p1 = uv_cur.astype(np.float32).reshape(-1, 1, 2).copy()
-    w = int(window_px)
-    q, st, _ = cv2.calcOpticalFlowPyrLK(ref_grey, cur_grey, p0, p1, winSize=(w, w), maxLevel=1,
-                                        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
-    q = q.reshape(-1, 2).astype(np.float64)
-    ok = st.reshape(-1).astype(bool) & np.all(np.isfinite(q), axis=1)
-    ok &= np.linalg.norm(q - uv_cur, axis=1) <= max_px
-    return np.where(ok[:, None], q, uv_cur)
+    q, _ = track_patches(ref_grey, cur_grey, uv_ref, uv_cur, int(window_px), max_px)
+    return q
 
 
 @dataclass
@@ -174,9 +167,12 @@ class _Flow:
 def flow_track(prev_grey: np.ndarray, cur_grey: np.ndarray, uv_prev: np.ndarray, window_px: int, levels: int,
                fb_max_px: float) -> tuple[np.ndarray, np.ndarray]:
     """(M,2) positions in `cur_grey` of points `uv_prev` of `prev_grey` by pyramidal Lucas-Kanade,
-    and (M,) bool: tracked both ways and back within `fb_max_px` of where it started."""
+    and (M,) bool: tracked both ways and back within `fb_max_px` of where it started. OpenCV's
+    Lucas-Kanade compares raw intensities (an exposure jump of 1.5x loses half the tracks), so
+    both images are first normalised to the same mean and contrast."""
     if len(uv_prev) == 0:
         return np.zeros((0, 2), np.float64), np.zeros(0, bool)
+    prev_grey, cur_grey = photometric_normalised(prev_grey), photometric_normalised(cur_grey)
     p0 = np.asarray(uv_prev, np.float32).reshape(-1, 1, 2)
     w = int(window_px)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-2)

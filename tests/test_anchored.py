@@ -114,3 +114,25 @@ def test_warped_track_finds_the_surface_point_after_a_large_viewpoint_change():
     p_id, good_id = track_warped(fa.left, fc.left, uv, init, np.repeat(np.eye(2)[None], len(uv), 0))
     assert good_id.sum() < good.sum()
     assert np.median(np.linalg.norm(p_id[good_id] - truth[good_id], axis=1)) > 3 * np.median(err)
+
+
+def test_warped_track_ignores_an_exposure_change():
+    """The current image x 1.5 + 20 (exactly, no clipping): the anchored re-measurements land
+    where they did, within 0.05 px."""
+    scene = forest_like_scene(1, fx=CAM.fx)
+    T_c = make_T(Rotation.from_euler("y", 3.0, degrees=True).as_matrix(), [0.2, 0.0, 1.5])
+    fa, dep_a = scene.render_stereo(CAM, np.eye(4))
+    fc, _ = scene.render_stereo(CAM, T_c)
+    dim = 30 + 2 * (fc.left.astype(np.int64) // 4)
+    bright = (3 * dim // 2 + 20).astype(np.uint8)
+    uv = cv2.goodFeaturesToTrack(fa.left, 300, 0.01, 7).reshape(-1, 2).astype(np.float64)
+    z = dep_a[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
+    planes, _ = disparity_planes((FB / dep_a).astype(np.float32), uv, FB / z)
+    pred, J, ok = plane_affines(CAM.K, inv_T(T_c), planes, FB, uv)
+    inside = ok & np.all((pred > 12) & (pred < [CAM.width - 12, CAM.height - 12]), axis=1)
+    uv, pred, J = uv[inside], pred[inside], J[inside]
+    init = pred + np.random.default_rng(2).normal(0, 0.5, pred.shape)
+    p, good = track_warped(fa.left, dim.astype(np.uint8), uv, init, J)
+    q, good_b = track_warped(fa.left, bright, uv, init, J)
+    assert good.sum() > 100 and np.array_equal(good, good_b)
+    assert np.all(np.linalg.norm(p - q, axis=1)[good] < 0.05)

@@ -248,3 +248,38 @@ def test_sheared_refinement_on_slanted_ground_and_no_depth_across_depth_edges():
     assert (v_df & ground).sum() > 0.85 * (v_sh & ground).sum()
     assert (v_df & edge).sum() < 0.6 * (v_sh & edge).sum()
     assert not np.any(v_df & ~v_sh)                           # the share test only removes depth
+
+
+def _exposures(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image at a dim exposure (even grey values 30..156) and exactly that x 1.5 + 20."""
+    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    dim = 30 + 2 * (g.astype(np.int64) // 4)
+    return dim.astype(np.uint8), (3 * dim // 2 + 20).astype(np.uint8)
+
+
+def test_disparity_refinement_ignores_the_right_cameras_exposure(rendered):
+    """The right image x 1.5 + 20: the refined disparities at keypoints (both Lucas-Kanade steps,
+    on the same SGBM map) stay within 0.05 px, and SGBM itself, given the brighter right image,
+    keeps its valid share (the right image is mapped onto the left's exposure first)."""
+    frame, depth = rendered
+    left = _exposures(frame.left)[0]
+    dim, bright = _exposures(frame.right)
+    rng = np.random.default_rng(5)
+    uv = np.column_stack([rng.uniform(110, CAM.width - 10, 500), rng.uniform(10, CAM.height - 10, 500)])
+    feats = _feat(uv)
+    sm = StereoMatcher(StereoConfig(), CAM)
+    disp = sm.compute_disparity(left, dim)
+    plain = StereoMatcher(StereoConfig(refine_subpixel=False), CAM).points_from_disparity(feats, disp)
+    a = sm.points_from_disparity(feats, disp, left, dim)
+    b = sm.points_from_disparity(feats, disp, left, bright)
+    ok = a.valid & b.valid
+    assert ok.sum() > 300 and np.array_equal(a.valid, b.valid)
+    refined = np.abs(a.uv_right[ok, 0] - plain.uv_right[ok, 0]) > 0.05
+    assert refined.mean() > 0.5                                   # the refinement did move them
+    assert np.all(np.abs(a.uv_right[ok, 0] - b.uv_right[ok, 0]) < 0.05)
+    d_bright = sm.compute_disparity(left, bright)
+    assert np.isfinite(d_bright).mean() > 0.97 * np.isfinite(disp).mean()
+    gt = CAM.fx * CAM.baseline / depth
+    smooth = _smooth_mask(depth)
+    both = np.isfinite(disp) & np.isfinite(d_bright) & smooth
+    assert np.median(np.abs(d_bright - gt)[both]) < 1.2 * np.median(np.abs(disp - gt)[both])

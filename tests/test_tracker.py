@@ -539,3 +539,58 @@ def test_flow_follows_a_known_shift_and_drops_tracks_that_do_not_come_back():
     np.testing.assert_allclose(q[:3] - uv[:3], [[3.4, -1.7]] * 3, atol=0.05)
     q0, ok0 = flow_track(a, b, np.zeros((0, 2)), 21, 3, 1.0)
     assert q0.shape == (0, 2) and ok0.shape == (0,)
+
+
+def _exposures(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image at a dim exposure (even grey values 30..156) and exactly that x 1.5 + 20 (65..254:
+    no rounding, no clipping)."""
+    g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    dim = 30 + 2 * (g.astype(np.int64) // 4)
+    return dim.astype(np.uint8), (3 * dim // 2 + 20).astype(np.uint8)
+
+
+def test_track_refinement_ignores_an_exposure_change():
+    """The current image x 1.5 + 20: every refined track lands where it did (0.05 px), where
+    OpenCV's Lucas-Kanade on the raw intensities moves most of them."""
+    scene = forest_like_scene(0)
+    poses = trajectory(4)
+    ref, depth = scene.render_stereo(CAM, poses[0])
+    cur, _ = scene.render_stereo(CAM, poses[3])
+    grey = ref.left if ref.left.ndim == 2 else cv2.cvtColor(ref.left, cv2.COLOR_RGB2GRAY)
+    dim, bright = _exposures(cur.left)
+    uv0 = cv2.goodFeaturesToTrack(grey, 300, 0.01, 6).reshape(-1, 2).astype(np.float64)
+    z = depth[np.rint(uv0[:, 1]).astype(int), np.rint(uv0[:, 0]).astype(int)]
+    P = np.column_stack([(uv0[:, 0] - CAM.cx) / CAM.fx, (uv0[:, 1] - CAM.cy) / CAM.fy, np.ones(len(uv0))]) * z[:, None]
+    truth = project(CAM.K, transform_points(inv_T(poses[3]) @ poses[0], P))
+    inside = np.all((truth > 10) & (truth < [CAM.width - 10, CAM.height - 10]), axis=1)
+    uv0, truth = uv0[inside], truth[inside]
+    start = truth + np.random.default_rng(3).uniform(-0.7, 0.7, truth.shape)
+    a = refine_tracks(grey, dim, uv0, start)
+    b = refine_tracks(grey, bright, uv0, start)
+    moved = np.linalg.norm(a - start, axis=1) > 0.05
+    assert moved.mean() > 0.8
+    assert np.all(np.linalg.norm(a - b, axis=1) < 0.05)
+    raw = [cv2.calcOpticalFlowPyrLK(grey, img, uv0.astype(np.float32).reshape(-1, 1, 2),
+                                    start.astype(np.float32).reshape(-1, 1, 2), winSize=(11, 11), maxLevel=1,
+                                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW)[0].reshape(-1, 2) for img in (dim, bright)]
+    assert np.mean(np.linalg.norm(raw[0] - raw[1], axis=1) > 0.05) > 0.5
+
+
+def test_flow_survives_an_exposure_jump():
+    """Flow from an image to the next one shifted by (3.4, -1.7) px and 1.5 x brighter + 20: the
+    tracks are kept and find the shift to 0.1 px (OpenCV's Lucas-Kanade alone loses or misplaces many)."""
+    rng = np.random.default_rng(0)
+    big = cv2.GaussianBlur(rng.uniform(0, 255, (260, 340)).astype(np.float32), (0, 0), 2.0)
+    big = cv2.normalize(big, None, 30, 157, cv2.NORM_MINMAX)
+    M = np.float32([[1, 0, 3.4], [0, 1, -1.7]])
+    a = np.rint(big[30:230, 20:320]).astype(np.uint8)
+    b = cv2.warpAffine(big, M, (340, 260), flags=cv2.INTER_CUBIC)[30:230, 20:320]
+    b = np.rint(np.clip(1.5 * b + 20.0, 0, 255)).astype(np.uint8)
+    uv = np.stack(np.meshgrid(np.linspace(30, 270, 9), np.linspace(30, 170, 6)), -1).reshape(-1, 2)
+    q, ok = flow_track(a, b, uv, 21, 3, 1.0)
+    assert ok.all()
+    np.testing.assert_allclose(q - uv, np.broadcast_to([3.4, -1.7], uv.shape), atol=0.1)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, uv.astype(np.float32).reshape(-1, 1, 2), None, winSize=(21, 21),
+                                         maxLevel=3)
+    raw_err = np.linalg.norm(p1.reshape(-1, 2) - uv - [3.4, -1.7], axis=1)
+    assert np.mean((st.reshape(-1) == 0) | (raw_err > 0.1)) > 0.3
