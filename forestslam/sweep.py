@@ -374,6 +374,42 @@ def ablation_tables(results: Sequence[SweepResult], *, features: Sequence[str], 
     return "\n".join(md), data
 
 
+def condition_tables(results: Sequence[SweepResult], *, conditions: Sequence[str], features: Sequence[str],
+                     blurs: Sequence[int]) -> tuple[str, dict[str, Any]]:
+    """Forest conditions (sharp / exposure / sway / both) as rows, one table per blur kernel K:
+    ATE RMSE of every trajectory and the median RPE of the last, each the mean over the seeds
+    (and the worst seed), with the number of seeds that ran. Tasks carry params
+    condition/seed/features/blur.
+
+    Returns (markdown, data) with data[K][condition][features][metric] = {"mean", "max", "seeds"}."""
+    trajs = _trajectory_names(results)
+    metrics = [(t, "ate_rmse_m", f"{t} ATE m") for t in trajs] + \
+        ([(trajs[-1], "rpe_median_pct", f"{trajs[-1]} RPE %")] if trajs else [])
+    groups: dict[tuple, list[SweepResult]] = {}
+    for r in results:
+        key = (r.params.get("condition"), r.params.get("features"), int(r.params.get("blur", 0)))
+        groups.setdefault(key, []).append(r)
+    md: list[str] = []
+    data: dict[str, Any] = {}
+    for k in blurs:
+        rows = []
+        for c in conditions:
+            for f in features:
+                rs = groups.get((c, f, k), [])
+                cells, stats = [], {}
+                for traj, key, label in metrics:
+                    vals = [v for v in (_value(r, traj, key) for r in rs) if v is not None]
+                    stats[label] = {"mean": _mean(vals), "max": max(vals) if vals else None, "seeds": len(vals)}
+                    nd = 4 if key == "ate_rmse_m" else 3
+                    cells.append(f"{np.mean(vals):.{nd}f} ({max(vals):.{nd}f})" if vals else "failed")
+                ok = sum(r.ok for r in rs)
+                rows.append([c, f] + cells + [f"{ok}/{len(rs)}"])
+                data.setdefault(str(k), {}).setdefault(c, {})[f] = stats
+        md.append(f"forest conditions, motion blur K={k}: mean over seeds (worst seed)\n\n"
+                  + _md(["condition", "features"] + [m[2] for m in metrics] + ["seeds ok"], rows))
+    return "\n".join(md), data
+
+
 def leaderboard_tables(results: Sequence[SweepResult]) -> tuple[str, dict[str, Any]]:
     """Per-sequence and average median RPE % in the BotanicGarden leaderboard layout (rows:
     sequences, columns: systems): our trajectories (odometry-only, BA-only, full SLAM), and the

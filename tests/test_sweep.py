@@ -153,3 +153,107 @@ def test_leaderboard_puts_published_rows_beside_real_sequences(tmp_path, monkeyp
     assert avg_bg == f"| average (1 BotanicGarden) |  |  | {ours[0]:.3f} | 0.823 | 5.823 | 5.220 | 4.118 | 3.859 |"
     assert "ATE RMSE m" in out and (tmp_path / "lb" / "leaderboard.json").is_file()
 
+
+
+def _fake_synthesize(out_dir, name, frames, trajectory="loop", seed=0, scale=0.5, blur=0, exposure_jitter=0.0,
+                     progress=True, *, sway=0.0, workers=1, **_):
+    """A renderer stand-in: an empty bag and the metadata of the conditions it was asked for."""
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.bag").write_bytes(b"")
+    meta = {"frames": frames, "seed": seed, "scale": scale, "exposure_jitter": exposure_jitter, "sway": sway}
+    (out / f"{name}.meta.json").write_text(json.dumps(meta))
+    return {"meta": meta}
+
+
+def _fake_run_conditions(cfg, bag, out, *, progress=False, atomic=True):
+    """A pipeline stand-in whose drift grows with the sequence's exposure jitter and sway (its meta.json)."""
+    import json
+
+    meta = json.loads(Path(bag).with_suffix(".meta.json").read_text())
+    gt = _line(300, 0.1, 1.0)
+    k = 1.0 + 0.002 * (1 + 10 * meta["exposure_jitter"] + 10 * meta["sway"] + 0.1 * meta["seed"])
+    m = {name: evaluate(_line(300, 0.1 * (1 + f * (k - 1)), 1.0), gt, segment_m=5.0, name=name).to_dict()
+         for name, f in (("odometry", 1.0), ("slam", 0.5))}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return {"sequence": str(bag), "rpe_segment_m": 5.0, "trajectories": m}
+
+
+def test_ablate_renders_the_forest_conditions_and_tables_them_by_seed_means(tmp_path, monkeypatch, capsys):
+    import forestslam.datasets.synth
+    import forestslam.pipeline
+    from forestslam.cli import main
+
+    monkeypatch.setattr(forestslam.pipeline, "run_sequence", _fake_run_conditions)
+    monkeypatch.setattr(forestslam.datasets.synth, "synthesize", _fake_synthesize)
+    data = tmp_path / "loops"
+    rc = main(["ablate", "--conditions", "sharp,exposure,sway,both", "--seeds", "4,5", "--frames", "6",
+               "--scale", "0.25", "--features", "orb+bf", "--blur", "0,4", "--data", str(data),
+               "--out", str(tmp_path / "abl"), "--serial", "--no-match-pictures"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    metas = {p.stem.split(".")[0]: __import__("json").loads(p.read_text()) for p in data.glob("*.meta.json")}
+    assert len(metas) == 8
+    assert metas["sharp-s4"]["exposure_jitter"] == 0 and metas["sharp-s4"]["sway"] == 0
+    assert metas["exposure-s5"]["exposure_jitter"] == 0.2 and metas["exposure-s5"]["sway"] == 0
+    assert metas["sway-s4"]["sway"] == 0.3 and metas["both-s5"] == {**metas["both-s5"], "exposure_jitter": 0.2,
+                                                                      "sway": 0.3}
+    lines = out.splitlines()
+    for k in (0, 4):
+        i = lines.index(f"forest conditions, motion blur K={k}: mean over seeds (worst seed)")
+        assert lines[i + 2] == "| condition | features | odometry ATE m | slam ATE m | slam RPE % | seeds ok |"
+        rows = lines[i + 4:i + 8]
+        assert [r.split(" | ")[0] for r in rows] == ["| sharp", "| exposure", "| sway", "| both"]
+        assert all(r.endswith("| 2/2 |") for r in rows)
+        ate = [float(r.split(" | ")[2].split()[0]) for r in rows]
+        assert ate[0] < ate[1] < ate[3] and ate[0] < ate[2] < ate[3]
+    # a second study reuses the rendered loops
+    monkeypatch.setattr(forestslam.datasets.synth, "synthesize", None)
+    assert main(["ablate", "--conditions", "both", "--seeds", "4", "--features", "orb+bf", "--blur", "0",
+                 "--data", str(data), "--out", str(tmp_path / "abl2"), "--serial", "--no-match-pictures"]) == 0
+    assert main(["ablate", "--conditions", "windy", "--out", str(tmp_path / "abl3"), "--serial"]) == 2
+
+
+def test_bench_pipeline_has_a_row_per_condition_and_seed(tmp_path, monkeypatch, capsys):
+    """tools/bench_pipeline.py --conditions: one sequence per (condition, seed), rendered with the
+    condition's synth flags, a row each, and the mean ATE per condition (stand-ins for synth and run)."""
+    import importlib.util
+    import json
+    import sys
+
+    tool = Path(__file__).parents[1] / "tools" / "bench_pipeline.py"
+    spec = importlib.util.spec_from_file_location("bench_pipeline", tool)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    calls = []
+
+    def fake_run(cmd, check=True, **_):
+        calls.append(cmd)
+        args = dict(zip(cmd, cmd[1:]))
+        if "synth" in cmd:
+            (Path(args["--out"]) / f"{args['--name']}.meta.json").write_text(json.dumps({"fps": 10.0}))
+        else:
+            out = Path(args["--out"])
+            out.mkdir(parents=True)
+            ate = 0.01 if "sharp" in args["--bag"] else 0.02
+            traj = {k: {"ate_rmse_m": ate * f} for k, f in (("odometry", 2), ("ba", 1), ("slam", 1))}
+            (out / "metrics.json").write_text(json.dumps({"frames": 6, "keyframes": 2, "timings": {"fps": 1.0},
+                                                          "trajectories": traj, "loop": {"accepted": 0}}))
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    monkeypatch.setattr(sys, "argv", ["bench_pipeline.py", "--frames", "6", "--scales", "0.25", "--features", "orb+bf",
+                                      "--conditions", "sharp", "both", "--seeds", "1", "2",
+                                      "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r")])
+    assert bench.main() == 0
+    out = capsys.readouterr().out.splitlines()
+    synth = [c for c in calls if "synth" in c]
+    assert len(synth) == 4 and len(calls) == 8
+    both = [c for c in synth if "-both" in c[c.index("--name") + 1]]
+    assert all(c[c.index("--sway") + 1] == "0.3" and c[c.index("--exposure-jitter") + 1] == "0.2" for c in both)
+    assert all("--sway" not in c for c in synth if c not in both)
+    rows = [r for r in out if r.startswith("| loop6-")]
+    assert len(rows) == 4 and {r.split(" | ")[1:3] == ["both", "2"] for r in rows} == {True, False}
+    assert "| sharp | orb+bf | 2 | 0.0200 | 0.0100 | 0.0100 |" in out
+    assert "| both | orb+bf | 2 | 0.0400 | 0.0200 | 0.0200 |" in out

@@ -7,8 +7,11 @@ peak memory and the ATE of every trajectory.
     .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
     .venv/bin/python tools/bench_pipeline.py --features orb+bf aliked+lightglue --scales 0.5 1.0
     .venv/bin/python tools/bench_pipeline.py --bag data/loop800.bag --set odometry.between_keyframes=match
+    .venv/bin/python tools/bench_pipeline.py --frames 360 --conditions sharp exposure sway both --seeds 21 22 23
 
-Sequences are rendered once into --data (`forest-slam synth`) and reused. Each run is its own
+Sequences are rendered once into --data (`forest-slam synth`) and reused; with --conditions, one
+loop per (condition, seed): sharp, exposure (--exposure-jitter 0.2), sway (--sway 0.3) or both, and
+a second table gives each condition's mean ATE over the seeds. Each run is its own
 process (peak RSS is that process's), writing into --out/<sequence>-<features>-<scale>.
 Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone.
 """
@@ -34,15 +37,52 @@ def forest_slam() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "forestslam.cli"]
 
 
-def render(data: Path, name: str, args: argparse.Namespace, scale: float) -> Path:
+def render(data: Path, name: str, args: argparse.Namespace, scale: float, seed: int | None = None,
+           condition: str = "sharp") -> Path:
+    from forestslam.datasets.synth import condition_kwargs
+
     bag = data / f"{name}.bag"
     if not (data / f"{name}.meta.json").is_file():
+        seed = args.seed if seed is None else seed
         cmd = forest_slam() + ["synth", "--out", str(data), "--name", name, "--frames", str(args.frames),
-                               "--trajectory", args.trajectory, "--seed", str(args.seed), "--scale", str(scale)]
+                               "--trajectory", args.trajectory, "--seed", str(seed), "--scale", str(scale)]
         if args.blur:
             cmd += ["--blur", str(args.blur)]
+        kw = condition_kwargs(condition)
+        if condition != "sharp":
+            cmd += ["--exposure-jitter", str(kw["exposure_jitter"]), "--sway", str(kw["sway"])]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return bag
+
+
+def planned_sequences(args: argparse.Namespace) -> list[tuple[str, Path, str, int]]:
+    """(name, bag, condition, seed) of every sequence the benchmark runs, rendered where needed."""
+    if args.bag:
+        return [(args.bag.stem, args.bag, "-", args.seed)]
+    out = []
+    for scale in args.scales:
+        for condition in args.conditions or ["sharp"]:
+            for seed in args.seeds or [args.seed]:
+                name = f"{args.trajectory}{args.frames}-s{seed}-x{scale:g}" + (f"-blur{args.blur}" if args.blur else "")
+                if args.conditions:
+                    name += f"-{condition}"
+                out.append((name, render(args.data, name, args, scale, seed, condition), condition, seed))
+    return out
+
+
+def condition_summary(rows: list[dict]) -> str:
+    """Mean ATE of each trajectory over the seeds, per (condition, features)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["condition"], r["features"]), []).append(r)
+    lines = ["| condition | features | seeds | ATE odo m | ATE BA m | ATE SLAM m |", "|" + " --- |" * 6]
+    for (condition, features), rs in groups.items():
+        means = []
+        for key in ("ate_odometry_m", "ate_ba_m", "ate_slam_m"):
+            vals = [r[key] for r in rs if r.get(key) is not None]
+            means.append(f"{sum(vals) / len(vals):.4f}" if vals else "-")
+        lines.append(f"| {condition} | {features} | {len(rs)} | " + " | ".join(means) + " |")
+    return "\n".join(lines)
 
 
 def run_one(bag: Path, out: Path, features: str, overrides: list[str]) -> tuple[dict, float]:
@@ -82,9 +122,10 @@ def fmt(v, nd=1) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    cols = ["sequence", "features", "frames", "keyframes", "fps", "rt_factor"] + [s for _, s in STAGES] + \
+    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "fps", "rt_factor"] + \
+        [s for _, s in STAGES] + \
         ["peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
-    head = ["sequence", "features", "frames", "kf", "frames/s", "x real time"] + \
+    head = ["sequence", "condition", "seed", "features", "frames", "kf", "frames/s", "x real time"] + \
         [f"{s} ms (med/p95)" for _, s in STAGES] + ["peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
@@ -104,6 +145,9 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=400)
     p.add_argument("--trajectory", default="loop", choices=["loop", "figure8", "straight"])
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seeds", nargs="+", type=int, help="several seeds (one sequence each; default: --seed)")
+    p.add_argument("--conditions", nargs="+", choices=["sharp", "exposure", "sway", "both"],
+                   help="forest conditions as rows: exposure jitter 0.2, 30 %% swaying foliage, both")
     p.add_argument("--blur", type=int, default=0)
     p.add_argument("--data", type=Path, default=Path("out/bench/data"))
     p.add_argument("--out", type=Path, default=Path("out/bench/runs"))
@@ -113,23 +157,19 @@ def main() -> int:
 
     args.data.mkdir(parents=True, exist_ok=True)
     rows = []
-    if args.bag:
-        sequences = [(args.bag.stem, args.bag)]
-    else:
-        sequences = []
-        for scale in args.scales:
-            name = f"{args.trajectory}{args.frames}-s{args.seed}-x{scale:g}" + (f"-blur{args.blur}" if args.blur else "")
-            sequences.append((name, render(args.data, name, args, scale)))
-    for name, bag in sequences:
+    for name, bag, condition, seed in planned_sequences(args):
         meta_file = bag.with_name(bag.stem + ".meta.json")
         fps_camera = json.loads(meta_file.read_text()).get("fps", 10.0) if meta_file.is_file() else 10.0
         for features in args.features:
             out = args.out / f"{name}-{features}"
             m, wall = run_one(bag, out, features, args.set)
-            rows.append(row(name, features, m, wall, fps_camera))
+            rows.append({**row(name, features, m, wall, fps_camera), "condition": condition, "seed": seed})
             print(f"{name} {features}: {rows[-1]['fps']:.2f} frames/s, ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
                   file=sys.stderr)
     print(table(rows))
+    if args.conditions:
+        print()
+        print(condition_summary(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
     return 0

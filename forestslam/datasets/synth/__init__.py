@@ -7,6 +7,6 @@ trajectories in path.py, the world-fixed textures in textures.py.
 """
 
 from forestslam.datasets.synth.world import ForestWorld
-from forestslam.datasets.synth.writer import synthesize
+from forestslam.datasets.synth.writer import CONDITION_NAMES, condition_kwargs, synthesize
 
-__all__ = ["ForestWorld", "synthesize"]
+__all__ = ["CONDITION_NAMES", "ForestWorld", "condition_kwargs", "synthesize"]

@@ -28,6 +28,19 @@ log = logging.getLogger(__name__)
 
 GENERATOR = "forestslam.synth/1"
 
+# the forest conditions the ablation and the benchmark compare (issue: real forests change exposure
+# and move their leaves): synthesize() keyword arguments at the default strengths
+CONDITION_NAMES = ("sharp", "exposure", "sway", "both")
+
+
+def condition_kwargs(condition: str, exposure_jitter: float = 0.2, sway: float = 0.3) -> dict[str, float]:
+    """`synthesize` keywords of a condition: sharp (none), exposure (jitter G), sway (share F), both."""
+    if condition not in CONDITION_NAMES:
+        raise ValueError(f"condition must be one of {', '.join(CONDITION_NAMES)}, got {condition!r}")
+    return {"exposure_jitter": exposure_jitter if condition in ("exposure", "both") else 0.0,
+            "sway": sway if condition in ("sway", "both") else 0.0}
+
+
 SEQUENCE_FILES = (("bag", ".bag"), ("gt", ".gt.tum"), ("gt_cam", ".gt_cam.tum"), ("calib", ".calib.yaml"),
                   ("gt_map", ".gt_map.ply"), ("meta_file", ".meta.json"))
 
