@@ -118,11 +118,12 @@ def confident_mask(disparity: np.ndarray, camera: StereoCamera, cfg: MappingConf
     disp = np.asarray(disparity, dtype=np.float32)
     z_max = effective_max_depth(camera, cfg, views=1) if max_depth is None else max_depth
     with np.errstate(invalid="ignore", divide="ignore"):
-        ok = np.isfinite(disp) & (disp >= cfg.min_disparity_px)
-        z = camera.fx * camera.baseline / np.where(ok, disp, np.nan)
-        ok &= (z >= cfg.min_depth_m) & (z <= z_max)
+        valid = np.isfinite(disp) & (disp >= cfg.min_disparity_px)
+        z = camera.fx * camera.baseline / np.where(valid, disp, np.nan)
+        ok = valid & (z >= cfg.min_depth_m) & (z <= z_max)
     if cfg.max_disparity_step_px is not None:
-        ok &= _disparity_step(np.where(ok, disp, np.nan)) <= cfg.max_disparity_step_px
+        # steps over every valid disparity: a silhouette against background beyond the range is an edge too
+        ok &= _disparity_step(np.where(valid, disp, np.nan)) <= cfg.max_disparity_step_px
     if left is not None and cfg.min_texture is not None and cfg.min_texture > 0:
         ok &= _local_std(_grey(left)) >= cfg.min_texture
     if disparity_right is not None:

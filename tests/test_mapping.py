@@ -93,11 +93,15 @@ def test_keyframe_cloud_drops_depth_edges_and_left_right_outliers():
     disp = np.full((h, w), d2, np.float32)
     disp[:, : w // 2] = d1                         # a step at the middle column
     cfg = MappingConfig(pixel_stride=1, keyframe_voxel_size=0.005, max_points_per_keyframe=None,
-                        max_disparity_step_px=1.5)
+                        max_disparity_step_px=1.5, max_depth_std_m=None)
     c = keyframe_cloud(_textured(), disp, CAM, cfg)
     u = np.rint(c.points_c[:, 0] / c.points_c[:, 2] * CAM.fx + CAM.cx)
     assert not np.isin(u, [w // 2 - 1, w // 2]).any()                  # the two edge columns are gone
     assert set(np.round(c.points_c[:, 2], 4)) == {3.0, 6.0}             # no flying points in between
+    # the far side beyond the range (6 m > one keyframe's 5.5 m at 0.15 m): still an edge
+    c_near = keyframe_cloud(_textured(), disp, CAM, cfg.model_copy(update={"max_depth_std_m": 0.15}))
+    u = np.rint(c_near.points_c[:, 0] / c_near.points_c[:, 2] * CAM.fx + CAM.cx)
+    assert set(np.round(c_near.points_c[:, 2], 4)) == {3.0} and not np.isin(u, [w // 2 - 1]).any()
     # left-right check: a right disparity that agrees on the top half only
     disp_plane = np.full((h, w), d1, np.float32)
     disp_right = disp_plane.copy()
