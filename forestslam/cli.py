@@ -13,7 +13,7 @@ import sys
 import traceback
 
 # module name in forestslam.commands, in the order `--help` lists them
-COMMANDS = ["synth", "run", "eval", "compare", "peer", "map_eval", "match_eval", "ablate", "leaderboard", "calib", "weights", "demo", "info"]
+COMMANDS = ["synth", "run", "replay", "eval", "compare", "peer", "map_eval", "match_eval", "ablate", "leaderboard", "calib", "weights", "demo", "info"]
 
 
 def build_parser() -> argparse.ArgumentParser:

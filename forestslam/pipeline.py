@@ -16,6 +16,7 @@ loop closing on, the full SLAM trajectory.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import resource
@@ -35,7 +36,8 @@ from frontend.geometry import inv_T
 from forestslam import outputs
 from frontend.io import write_text_atomic
 from frontend.stats import summary
-from frontend.types import FrameResult, Keyframe
+from forestslam.record import FrameRecord, Record, RecordHeader, RecordWriter
+from frontend.types import FrameResult, Keyframe, StereoCamera
 
 log = logging.getLogger("forestslam.pipeline")
 
@@ -72,24 +74,8 @@ class _RunLog:
 
 
 @dataclass
-class _FrameRecord:
-    index: int
-    stamp: float
-    T_w_c: np.ndarray       # odometry pose (rectified left camera)
-    ref_kf_id: int | None
-    T_kf_c: np.ndarray | None
-    status: str
-    ok: bool = True
-
-    @classmethod
-    def from_result(cls, res: FrameResult) -> "_FrameRecord":
-        return cls(res.index, res.stamp, res.T_w_c.copy(), res.ref_kf_id,
-                   None if res.T_kf_c is None else res.T_kf_c.copy(), res.status, bool(res.ok))
-
-
-@dataclass
 class RunState:
-    frames: list[_FrameRecord] = field(default_factory=list)
+    frames: list[FrameRecord] = field(default_factory=list)
     kf_stamps: dict[int, float] = field(default_factory=dict)
     kf_frame_index: dict[int, int] = field(default_factory=dict)
     kf_odometry: dict[int, np.ndarray] = field(default_factory=dict)
@@ -135,14 +121,16 @@ def _loop_ground_truth(state: RunState, gt_cam: Trajectory | None, closer, cfg: 
 
 def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *, progress: bool = True,
                  calibration_file: str | os.PathLike | None = None, overwrite: bool = False,
-                 atomic: bool = True, rerun: str | os.PathLike | None = None) -> dict[str, Any]:
+                 atomic: bool = True, rerun: str | os.PathLike | None = None,
+                 record: str | os.PathLike | None = None) -> dict[str, Any]:
     """Run the whole pipeline on one sequence; returns the metrics written to `out/metrics.json`.
 
     With `atomic` (the default) the run is written into a temporary folder beside `out` and
     renamed onto it when complete (forestslam.runfolder): a folder holding an earlier run is
     refused unless `overwrite`; a failed or interrupted run leaves `out` as it was. `atomic=False`
     writes straight into `out` (for sweeps, whose study folder is atomic as a whole).
-    `rerun`: also write a Rerun recording (.rrd) there (forestslam.reporting.rerun)."""
+    `rerun`: also write a Rerun recording (.rrd) there (forestslam.reporting.rerun).
+    `record`: also write the Tracking stage's output there (forestslam.record), for `replay_record`."""
     from forestslam.runfolder import check_output_folder, output_folder
     from forestslam.datasets.sequence import open_sequence
 
@@ -154,15 +142,101 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     if seq.calibration is None:
         raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
                         f"or put {bag.stem}.calib.yaml beside the bag")
+    if record is not None:
+        _check_record_path(Path(record), overwrite)
     fe = _make_frontend(cfg)
     if atomic:
         check_output_folder(out, overwrite)
+
+    def body(folder: Path) -> dict[str, Any]:
+        return _run(cfg, seq, fe, bag, folder, progress, _inside(rerun, out, folder), _inside(record, out, folder))
+
     if not atomic:
-        return _run_logged(cfg, seq, fe, bag, out, progress, out, rerun)
+        return _run_logged(cfg, out, out, body)
     with output_folder(out, overwrite, "run") as tmp:
-        metrics = _run_logged(cfg, seq, fe, bag, tmp, progress, out, rerun)
+        metrics = _run_logged(cfg, tmp, out, body)
     log.info("run written: %s", out)
     return metrics
+
+
+def replay_record(record: str | os.PathLike, out: str | os.PathLike, *, config: str | os.PathLike | None = None,
+                  overrides: list[str] | None = None, progress: bool = True, overwrite: bool = False) -> dict[str, Any]:
+    """LocalMapping, LoopClosing, MapFusion and Outputs from a record of the Tracking stage
+    (`run_sequence(record=...)`) into the run folder `out`; returns the metrics.
+
+    The front end's settings are the record's; the later stages' (`REPLAY_SECTIONS`) are the
+    record's too, or those of `config` when given, with `overrides` on top. With the record's own
+    settings the trajectories, maps and metrics (but timings) are those of the recording run."""
+    from forestslam.runfolder import check_output_folder, output_folder
+
+    rec = Record(record)
+    cfg = replay_config(rec, config, overrides)
+    fe = _make_frontend(cfg) if cfg.mode == "stereo" and cfg.backend.enabled and cfg.loop.enabled else None
+    out = check_output_folder(out, overwrite)
+    with output_folder(out, overwrite, "replay") as tmp:
+        metrics = _run_logged(cfg, tmp, out, lambda folder: _replay(cfg, rec, fe, folder, progress))
+    rec.close()
+    log.info("replay written: %s", out)
+    return metrics
+
+
+#: Config sections a replay may change: the stages after Tracking (the front end's are the record's).
+REPLAY_SECTIONS = ("name", "device", "backend", "loop", "mapping", "eval")
+
+
+def replay_config(rec: Record, config: str | os.PathLike | None, overrides: list[str] | None) -> Config:
+    """The record's config with the later stages' sections of `config` (all of them, defaults
+    included) and `overrides` on top; an override of a front-end key is refused."""
+    from forestslam.config import apply_overrides, config_from_dict, load_config
+
+    data = _known_settings(rec)
+    if config is not None:
+        later = load_config(config).model_dump(mode="json")
+        front = [k for k in later if k not in REPLAY_SECTIONS and k != "calibration" and later[k] != data.get(k)]
+        if front:
+            log.info("replay: %s of %s are not used (the front end's settings are the record's)",
+                     ", ".join(front), config)
+        data.update({k: later[k] for k in REPLAY_SECTIONS})
+    for ov in overrides or []:
+        if ov.split("=", 1)[0].split(".", 1)[0].strip() not in REPLAY_SECTIONS:
+            raise UserError(f"--set {ov}: a replay can change only {', '.join(REPLAY_SECTIONS)} settings; the "
+                            f"front end's are those of the record {rec.path}")
+    return config_from_dict(apply_overrides(data, overrides), f"{rec.path} (recorded config"
+                            f"{' + ' + str(config) if config else ''}{' + --set' if overrides else ''})")
+
+
+def _known_settings(rec: Record) -> dict[str, Any]:
+    """The record's config without the keys this version no longer has (a record outlives them);
+    any other problem with it is a RecordError."""
+    from pydantic import ValidationError
+
+    from forestslam.record import RecordError
+
+    data = json.loads(json.dumps(rec.header.config))
+    try:
+        Config.model_validate(data)
+        return data
+    except ValidationError as e:
+        errors = e.errors()
+    if any(err["type"] != "extra_forbidden" for err in errors):
+        raise RecordError(f"{rec.path}: the recorded config is not valid here: "
+                          f"{'; '.join('.'.join(map(str, err['loc'])) + ': ' + err['msg'] for err in errors)}")
+    for err in errors:
+        *parents, key = err["loc"]
+        node = data
+        for p in parents:
+            node = node[p]
+        node.pop(key, None)
+    log.warning("replay: the record's settings %s are not settings of this version (ignored)",
+                ", ".join(".".join(map(str, err["loc"])) for err in errors))
+    return data
+
+
+def _check_record_path(path: Path, overwrite: bool) -> None:
+    if path.exists() and (path.is_dir() or not overwrite):
+        raise UserError(f"--record {path}: exists; give --overwrite to replace it, or choose another file")
+    if not path.parent.is_dir():
+        raise UserError(f"--record {path}: the folder {path.parent} does not exist")
 
 
 def _inside(path: str | os.PathLike | None, out: Path, folder: Path) -> Path | None:
@@ -176,14 +250,13 @@ def _inside(path: str | os.PathLike | None, out: Path, folder: Path) -> Path | N
         return p
 
 
-def _run_logged(cfg: Config, seq, fe, bag: Path, folder: Path, progress: bool, out: Path,
-                rerun=None) -> dict[str, Any]:
-    """`_run` into `folder` with config.yaml and run.log there; failures and interruptions are logged."""
+def _run_logged(cfg: Config, folder: Path, out: Path, body) -> dict[str, Any]:
+    """`body(folder)` with config.yaml and run.log in `folder`; failures and interruptions are logged."""
     folder.mkdir(parents=True, exist_ok=True)
     write_text_atomic(folder / "config.yaml", dump_config(cfg))
     with _RunLog(folder / "run.log"):
         try:
-            return _run(cfg, seq, fe, bag, folder, progress, _inside(rerun, out, folder))
+            return body(folder)
         except KeyboardInterrupt:
             log.error("run interrupted (SIGINT/KeyboardInterrupt); %s was not written, the partial outputs "
                       "in %s are incomplete", out, folder)
@@ -229,7 +302,7 @@ def _make_frontend(cfg: Config):
 class Stages:
     """The stages of one run, connected by the pipeline (None: off in this run)."""
 
-    tracking: Any                           # frontend.Tracker | frontend.mono.MonoTracker
+    tracking: Any                           # frontend.Tracker | frontend.mono.MonoTracker (None: a replay)
     local_mapping: Any = None               # backend.Backend: local BA, sees the loops
     ba_only: Any = None                     # backend.Backend for the BA-only comparison: never sees a loop
     loop_closing: Any = None                # loop.LoopCloser
@@ -237,17 +310,19 @@ class Stages:
     map_skipped: str | None = None          # why this run has no map
 
 
-def build_stages(cfg: Config, fe, camera) -> Stages:
-    """The stages the config asks for (stereo: all of them; mono: tracking alone)."""
+def build_stages(cfg: Config, fe, camera, tracking: bool = True) -> Stages:
+    """The stages the config asks for (stereo: all of them; mono: tracking alone); `tracking`
+    False: all but Tracking (a replay of a record)."""
     stereo_mode = cfg.mode == "stereo"
-    if stereo_mode:
+    st = Stages(None)
+    if tracking and stereo_mode:
         from frontend.tracker import Tracker
 
-        st = Stages(Tracker(fe, camera, cfg.stereo, cfg.odometry))
-    else:
+        st.tracking = Tracker(fe, camera, cfg.stereo, cfg.odometry)
+    elif tracking:
         from frontend.mono import MonoTracker
 
-        st = Stages(MonoTracker(fe, camera.K, cfg.odometry))
+        st.tracking = MonoTracker(fe, camera.K, cfg.odometry)
     if stereo_mode and cfg.backend.enabled:
         from backend import Backend
 
@@ -313,9 +388,10 @@ def _close_loops(st: Stages, kf: Keyframe, state: RunState) -> None:
         state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
 
 
-def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: bool, recorder=None) -> None:
+def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: bool, recorder=None,
+                    writer: RecordWriter | None = None) -> None:
     """Every frame through Tracking; every keyframe through the other stages (and both, when
-    asked, into the Rerun recording)."""
+    asked, into the Rerun recording; keyframes into the record)."""
     from frontend.degrade import apply_degradation
 
     calib = seq.calibration
@@ -332,11 +408,13 @@ def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: boo
         state.time("track_ms", (time.perf_counter() - t0) * 1e3)
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
-        state.frames.append(_FrameRecord.from_result(res))
+        state.frames.append(FrameRecord.from_result(res))
         if recorder is not None:
             recorder.log_frame(res, frame, {"rectify": state.timings["rectify_ms"][-1],
                                             "track": state.timings["track_ms"][-1]})
         if res.keyframe is not None:
+            if writer is not None:
+                writer.add_keyframe(res.keyframe)
             _on_keyframe(st, res.keyframe, state)
             if recorder is not None:
                 recorder.log_keyframe(res.keyframe, len(state.loops), {k[:-3]: state.timings[k][-1] for k in (
@@ -371,14 +449,14 @@ def _final_trajectories(st: Stages, state: RunState, T_rect_left: np.ndarray
     return cam_traj, kf_poses_by_name
 
 
-def _stage_metrics(cfg: Config, seq, st: Stages, state: RunState, bag: Path, best: str, out: Path) -> dict[str, Any]:
+def _stage_metrics(cfg: Config, inputs: RunInputs, st: Stages, state: RunState, best: str, out: Path) -> dict[str, Any]:
     metrics: dict[str, Any] = {
-        "sequence": str(bag), "features": cfg.features.name, "mode": cfg.mode,
+        "sequence": inputs.sequence, "features": cfg.features.name, "mode": cfg.mode,
         "frames": len(state.frames), "keyframes": len(state.kf_stamps),
-        "tracking": dict(getattr(st.tracking, "stats", {})),
+        "tracking": dict(inputs.tracking),
         "best_trajectory": best,
-        "unpaired": dict(getattr(seq, "stats", {})),
-        "stamp_gaps": list(getattr(seq, "stamp_gaps", [])),
+        "unpaired": dict(inputs.unpaired),
+        "stamp_gaps": list(inputs.stamp_gaps),
     }
     if st.local_mapping is not None:
         metrics["backend"] = st.local_mapping.metrics()
@@ -417,11 +495,25 @@ def _timing_metrics(state: RunState, t_start: float) -> dict[str, Any]:
     return timings
 
 
-def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None) -> dict[str, Any]:
+@dataclass
+class RunInputs:
+    """What the stages after Tracking and the Outputs know of the sequence and of Tracking
+    (from the live run, or from its record)."""
+
+    sequence: str                           # the sequence as given (metrics.json)
+    sequence_path: Path                     # where files beside it (the ground-truth scan) are looked for
+    camera: StereoCamera                    # the rectified stereo camera
+    T_left_rect: np.ndarray                 # rectified left camera in the raw left camera
+    ground_truth: Trajectory | None         # of the raw left camera
+    unpaired: dict[str, Any]                # the sequence reader's statistics
+    stamp_gaps: list[dict[str, Any]]
+    tracking: dict[str, Any]                # the tracker's statistics
+
+
+def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None, record=None) -> dict[str, Any]:
     t_start = time.perf_counter()
     calib = seq.calibration
     camera = calib.rectified_camera
-    T_left_rect = calib.T_left_rectleft          # rectified left camera in the raw left camera
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
              camera.height, cfg.features.name, cfg.mode)
     _log_stamp_gaps(seq, cfg)
@@ -432,22 +524,72 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None)
 
         recorder = RerunRecorder(rerun, camera)
     state = RunState()
-    _track_sequence(cfg, seq, st, state, progress, recorder)
-    if not state.frames:
-        raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
-    check_tracking_health(dict(getattr(st.tracking, "stats", {})), len(state.frames),
-                          sum(1 for f in state.frames if not f.ok), cfg, bag)
+    writer = None if record is None else RecordWriter(record, cfg.loop.store_float16)
+    try:
+        _track_sequence(cfg, seq, st, state, progress, recorder, writer)
+        if not state.frames:
+            raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
+        check_tracking_health(dict(getattr(st.tracking, "stats", {})), len(state.frames),
+                              sum(1 for f in state.frames if not f.ok), cfg, bag)
+        inputs = RunInputs(str(bag), bag.absolute(), camera, calib.T_left_rectleft, seq.ground_truth,
+                           dict(getattr(seq, "stats", {})), list(getattr(seq, "stamp_gaps", [])),
+                           dict(getattr(st.tracking, "stats", {})))
+        if writer is not None:
+            path = writer.close(_record_header(cfg, calib, inputs), state.frames, seq.ground_truth)
+            log.info("record of the front end's output written: %s (%.1f MB)", path, path.stat().st_size / 1e6)
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    return _finish(cfg, st, state, inputs, out, t_start, recorder)
 
+
+def _record_header(cfg: Config, calib: StereoCalibration, inputs: RunInputs) -> RecordHeader:
+    from importlib.metadata import version
+
+    cam = inputs.camera
+    return RecordHeader(config=cfg.model_dump(mode="json"), calibration=calib.to_config().model_dump(mode="json"),
+                        sequence=inputs.sequence, sequence_path=str(inputs.sequence_path),
+                        camera={**{k: float(getattr(cam, k)) for k in ("fx", "fy", "cx", "cy", "baseline")},
+                                "width": int(cam.width), "height": int(cam.height)},
+                        T_left_rect=np.asarray(inputs.T_left_rect, float).tolist(),
+                        sequence_stats=inputs.unpaired, stamp_gaps=inputs.stamp_gaps, tracking=inputs.tracking,
+                        written_by=f"forest-slam {version('forest-slam')}")
+
+
+def _replay(cfg: Config, rec: Record, fe, out: Path, progress: bool) -> dict[str, Any]:
+    """The stages after Tracking on the record's keyframes, then the Outputs."""
+    t_start = time.perf_counter()
+    h = rec.header
+    camera = StereoCamera(**h.camera)
+    log.info("replay of %s: %d frames, %d keyframes of %s", rec.path, h.n_frames, len(h.keyframes), h.sequence)
+    st = build_stages(cfg, fe, camera, tracking=False)
+    state = RunState(frames=list(rec.frames))
+    bar = tqdm(rec.keyframes(), total=len(h.keyframes), desc="replay", unit="keyframe", disable=not progress,
+               dynamic_ncols=True)
+    for kf in bar:
+        _on_keyframe(st, kf, state)
+        bar.set_postfix(loops=len(state.loops), refresh=False)
+    bar.close()
+    inputs = RunInputs(h.sequence, Path(h.sequence_path), camera, np.asarray(h.T_left_rect, float),
+                       rec.ground_truth, h.sequence_stats, h.stamp_gaps, h.tracking)
+    return _finish(cfg, st, state, inputs, out, t_start, None)
+
+
+def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Path, t_start: float,
+            recorder=None) -> dict[str, Any]:
+    """After the last frame: the final optimisations, the trajectories and their evaluation, the
+    maps, metrics and every other output."""
+    T_left_rect, camera, gt = inputs.T_left_rect, inputs.camera, inputs.ground_truth
     cam_traj, kf_poses_by_name = _final_trajectories(st, state, inv_T(T_left_rect))
-    best = outputs.write_trajectories(out, cam_traj, bag.name, cfg.features.name, cfg.mode)
-    metrics = _stage_metrics(cfg, seq, st, state, bag, best, out)
-    gt = seq.ground_truth
+    best = outputs.write_trajectories(out, cam_traj, inputs.sequence_path.name, cfg.features.name, cfg.mode)
+    metrics = _stage_metrics(cfg, inputs, st, state, best, out)
     if gt is not None:
         _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
     if st.map_fusion is not None:
         t0 = time.perf_counter()
-        metrics["map"] = outputs.write_maps(cfg, st.map_fusion, kf_poses_by_name, best, out, bag, cam_traj, gt,
-                                            camera)
+        metrics["map"] = outputs.write_maps(cfg, st.map_fusion, kf_poses_by_name, best, out, inputs.sequence_path,
+                                            cam_traj, gt, camera)
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
     if st.map_skipped:
         metrics["map"] = {"skipped": st.map_skipped}

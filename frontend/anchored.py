@@ -3,7 +3,7 @@
 A keyframe's keypoints that continue a track were found by Lucas-Kanade tracking from the previous
 keyframe's patch (`tracker.refine_tracks`), so each re-observation inherits the error of the one
 before it and a track drifts off its surface point (on the synthetic forest: 0.6 px at the second
-observation, 1.2 px from the sixth on; `tools/backend_replay.py replay --truth`). Bundle
+observation, 1.2 px from the sixth on; `tools/backend_replay.py RECORD --truth`). Bundle
 adjustment treats the observations as independent, so the drift goes into the poses.
 
 Here every re-observation is measured against the patch of the track's first keyframe instead,

@@ -28,9 +28,10 @@ def tiny_bag(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run(tiny_bag, tmp_path_factory):
+    """The tiny run, which also records its front end's output (`run --record`) beside its folder."""
     out = tmp_path_factory.mktemp("run")
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
-    metrics = run_sequence(cfg, tiny_bag, out, progress=False)
+    metrics = run_sequence(cfg, tiny_bag, out, progress=False, record=out.parent / "tiny.record.npz", overwrite=True)
     return out, metrics
 
 
@@ -79,6 +80,76 @@ def test_map_is_compared_with_the_ground_truth_scan(run):
     for name, m in ev.items():
         assert m["n_map"] > 1000
         assert m["accuracy_median"] < 0.15, (name, m["accuracy_median"])
+
+
+def _without_timings(m):
+    if isinstance(m, dict):
+        return {k: _without_timings(v) for k, v in m.items()
+                if k not in ("timings", "peak_rss_mb") and not k.endswith("_ms")}
+    return m
+
+
+def test_replay_of_the_record_gives_the_recording_runs_results(run, tmp_path):
+    from forestslam.pipeline import replay_record
+
+    out, metrics = run
+    replayed = replay_record(out.parent / "tiny.record.npz", tmp_path / "replay", progress=False)
+    for name in ("trajectory_odometry.tum", "trajectory_ba.tum", "trajectory_slam.tum", "trajectory_optimised.tum",
+                 "map.ply", "map_odometry.ply", "slam.bag"):
+        assert (tmp_path / "replay" / name).read_bytes() == (out / name).read_bytes(), name
+    assert _without_timings(replayed) == _without_timings(metrics)
+    assert replayed["frames"] == 36 and replayed["keyframes"] == metrics["keyframes"]
+
+
+def test_replay_changes_only_the_later_stages(run, tmp_path):
+    from forestslam.errors import UserError
+    from forestslam.pipeline import replay_record
+
+    out, metrics = run
+    rec = out.parent / "tiny.record.npz"
+    m = replay_record(rec, tmp_path / "off", overrides=["loop.enabled=false", "mapping.enabled=false"], progress=False)
+    assert set(m["trajectories"]) == {"odometry", "ba"} and "map" not in m
+    assert (tmp_path / "off" / "trajectory_odometry.tum").read_bytes() == (out / "trajectory_odometry.tum").read_bytes()
+    with pytest.raises(UserError, match="features.max_keypoints=5.*front end"):
+        replay_record(rec, tmp_path / "no", overrides=["features.max_keypoints=5"], progress=False)
+    assert not (tmp_path / "no").exists()
+
+
+def test_a_record_outlives_a_setting_removed_since(run, tmp_path):
+    import zipfile
+
+    from forestslam.pipeline import replay_config
+    from forestslam.record import Record
+
+    out, _ = run
+    old = tmp_path / "old.npz"
+    with zipfile.ZipFile(out.parent / "tiny.record.npz") as zin, zipfile.ZipFile(old, "w") as zout:
+        for name in zin.namelist():
+            data = zin.read(name)
+            if name == "header.json":
+                h = json.loads(data)
+                h["config"]["backend"]["retired_setting"] = 1
+                data = json.dumps(h).encode()
+            zout.writestr(name, data)
+    cfg = replay_config(Record(old), None, ["backend.window_size=4"])
+    assert cfg.backend.window_size == 4 and cfg.features.name == "orb+bf"
+
+
+def test_a_file_that_is_not_a_record_of_this_version_is_one_line_and_exit_2(tmp_path):
+    import zipfile
+
+    old = tmp_path / "old.npz"
+    with zipfile.ZipFile(old, "w") as z:
+        z.writestr("header.json", json.dumps({"format": "forest-slam-record", "version": 0}))
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(3))
+    for path, what in ((old, "version 0"), (other, "not a forest-slam record"), (tmp_path / "nope.npz", "not found")):
+        r = subprocess.run([sys.executable, "-m", "forestslam.cli", "replay", str(path), "--out", str(tmp_path / "o")],
+                           capture_output=True, text=True)
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0] and str(path) in lines[0], r.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_loop_off_gives_odometry_and_ba_only(tiny_bag, tmp_path):

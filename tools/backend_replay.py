@@ -1,72 +1,26 @@
-"""Record a sequence's front-end output once, then replay it through the back end in about a
-minute per setting: per-keyframe local-BA cost (first/last 100 keyframes, quarters, LM iterations
-and passes) and the odometry-only and BA-only trajectories against the ground truth (median RPE,
-ATE, and the signed chord error of all pairs one RPE segment apart). On a synthetic bag,
---truth adds each back-end observation's error against the ray-cast surface point under its
-landmark's first observation, by track age and by depth.
+"""Replay a record of the front end's output (`forest-slam run --record FILE`) through the back end
+alone in about a minute per setting: per-keyframe local-BA cost (first/last 100 keyframes,
+quarters, LM iterations and passes) and the odometry-only and BA-only trajectories against the
+ground truth (median RPE, ATE, and the signed chord error of all pairs one RPE segment apart). On
+a synthetic bag, --truth adds each back-end observation's error against the ray-cast surface
+point under its landmark's first observation, by track age and by depth.
 
-    .venv/bin/python tools/backend_replay.py record --bag loop800.bag --out loop800.frontend.pkl
-    .venv/bin/python tools/backend_replay.py replay loop800.frontend.pkl [--set backend.KEY=VALUE] [--truth]
+    .venv/bin/forest-slam run --bag loop800.bag --config configs/synthetic.yaml --out runs/loop800 \
+        --record loop800.record.npz
+    .venv/bin/python tools/backend_replay.py loop800.record.npz [--config C] [--set backend.KEY=VALUE] [--truth]
 
-The replay uses this code's back-end defaults (with --set on top), so a recording outlives changes
-to the back end; with the same back-end settings it gives the same BA-only trajectory as
-`forest-slam run --loop off` on that bag. The recording is a pickle of this code version's packets
-(keyframes without descriptors and thumbnails): re-record after changing the front end.
+The replay uses this code's back-end defaults (or those of --config, with --set on top), so a
+record outlives changes to the back end; with the recording run's back-end settings it gives that
+run's BA-only trajectory (`forest-slam run --loop off`). `forest-slam replay` runs all the later
+stages (loops, map, every output) from the same record.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
-import pickle
 import time
-from pathlib import Path
 
 import numpy as np
-
-
-def record(a: argparse.Namespace) -> None:
-    from tqdm import tqdm
-
-    from forestslam.config import load_config
-    from forestslam.evaluation.trajectory import segment_length
-    from forestslam.pipeline import RunState, _FrameRecord, _make_frontend, find_calibration
-    from forestslam.datasets.sequence import open_sequence
-    from frontend.degrade import apply_degradation
-    from frontend.tracker import Tracker
-
-    bag = Path(a.bag)
-    cfg = load_config(a.config, a.set)
-    seq = open_sequence(bag, cfg.dataset, calibration=find_calibration(cfg, bag, None))
-    if seq.calibration is None:
-        raise SystemExit(f"{bag}: no calibration (put {bag.stem}.calib.yaml beside it)")
-    if seq.ground_truth is None:
-        raise SystemExit(f"{bag}: no ground truth to evaluate against")
-    camera = seq.calibration.rectified_camera
-    tracker = Tracker(_make_frontend(cfg), camera, cfg.stereo, cfg.odometry)
-    state = RunState()
-    keyframes = []
-    for frame in tqdm(seq, total=len(seq), desc="front end", unit="frame"):
-        frame = seq.calibration.rectify(apply_degradation(frame, cfg.degradation))
-        res = tracker.track(frame)
-        if res is None:
-            continue
-        state.frames.append(_FrameRecord.from_result(res))
-        kf = res.keyframe
-        if kf is not None:
-            state.kf_odometry[kf.id] = kf.T_w_c.copy()
-            keyframes.append(dataclasses.replace(kf, features=dataclasses.replace(kf.features, descriptors=None),
-                                                 thumbnail=None))
-    meta_path = bag.with_suffix(".meta.json")
-    data = {"bag": str(bag), "cfg": cfg, "keyframes": keyframes, "state": state, "gt": seq.ground_truth,
-            "calibration": seq.calibration, "segment_m": segment_length(seq.ground_truth.path_length(), cfg.eval),
-            "synth": json.loads(meta_path.read_text()) if meta_path.exists() else None}
-    tmp = Path(a.out).with_suffix(".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump(data, f)
-    tmp.replace(a.out)
-    print(f"{a.out}: {len(keyframes)} keyframes of {len(state.frames)} frames")
 
 
 def _chord_errors(traj, gt, segment_m: float) -> np.ndarray:
@@ -85,24 +39,37 @@ def _chord_errors(traj, gt, segment_m: float) -> np.ndarray:
 
 def replay(a: argparse.Namespace) -> None:
     from backend import Backend
-    from forestslam.config import load_config
-    from forestslam.evaluation.trajectory import evaluate
-    from forestslam.pipeline import anchored_trajectory
+    from forestslam.config import config_from_dict, load_config
+    from forestslam.evaluation.trajectory import evaluate, segment_length
+    from forestslam.pipeline import RunState, anchored_trajectory
     from forestslam.datasets.trajectory import Trajectory
+    from forestslam.record import Record, RecordError
     from frontend.geometry import inv_T
+    from frontend.types import StereoCamera
 
-    with open(a.recording, "rb") as f:
-        d = pickle.load(f)
+    try:
+        rec = Record(a.record)
+    except RecordError as e:
+        raise SystemExit(f"error: {e}") from None
     for kv in a.set:
         if not kv.startswith("backend."):
             raise SystemExit(f"--set {kv!r}: only backend.KEY=VALUE settings can be replayed")
-    cfg = load_config(None, a.set).backend    # this code's back-end defaults, not the recording's
-    calib = d["calibration"]
-    be = Backend(cfg, calib.rectified_camera)
-    t0 = time.perf_counter()
-    for kf in d["keyframes"]:
+    cfg = load_config(a.config, a.set).backend    # this code's back-end defaults, not the recording's
+    gt = rec.ground_truth
+    if gt is None:
+        raise SystemExit(f"{a.record}: the recorded sequence has no ground truth to evaluate against")
+    h = rec.header
+    camera = StereoCamera(**h.camera)
+    be = Backend(cfg, camera)
+    state = RunState(frames=rec.frames)
+    frame_of = {}
+    t_local = 0.0
+    for kf in rec.keyframes():
+        state.kf_odometry[kf.id] = kf.T_w_c.copy()
+        frame_of[kf.id] = kf.frame_index
+        t0 = time.perf_counter()
         be.add_keyframe(kf)
-    t_local = time.perf_counter() - t0
+        t_local += time.perf_counter() - t0
     t0 = time.perf_counter()
     be.optimize_global()
     t_global = time.perf_counter() - t0
@@ -121,40 +88,42 @@ def replay(a: argparse.Namespace) -> None:
               f"{med(lambda s: s.iterations):11.0f} {np.mean([s.passes for s in sub]):7.2f} "
               f"{med(lambda s: s.n_observations):13.0f} {med(lambda s: s.n_removed):8.0f}")
 
-    T_rect_left = inv_T(calib.T_left_rectleft)
-    state = d["state"]
+    T_rect_left = inv_T(np.asarray(h.T_left_rect))
+    segment_m = segment_length(gt.path_length(), config_from_dict(h.config, str(a.record)).eval)
     trajs = {"odometry": (np.array([f.stamp for f in state.frames]), np.stack([f.T_w_c for f in state.frames])),
              "ba": anchored_trajectory(state, be.keyframe_poses())}
     for name, (stamps, P) in trajs.items():
         tr = Trajectory(stamps, P, "left_camera").transformed(T_right=T_rect_left, frame="left_camera")
-        m = evaluate(tr, d["gt"], segment_m=d["segment_m"], name=name)
-        c = _chord_errors(tr, d["gt"], d["segment_m"])
+        m = evaluate(tr, gt, segment_m=segment_m, name=name)
+        c = _chord_errors(tr, gt, segment_m)
         rpe = "n/a" if m.rpe_median_pct is None else f"{m.rpe_median_pct:.4f} % ({m.rpe_n_segments} segments)"
         ate = "n/a" if m.ate_rmse_m is None else f"{m.ate_rmse_m:.4f} m"
         chords = (f"chords {len(c)}: signed mean {c.mean():+.4f} %, std {c.std():.4f} %, median |e| "
                   f"{np.median(np.abs(c)):.4f} %" if len(c) else "no chord of one segment")
-        print(f"  {name:9s} median RPE {rpe}, {d['segment_m']:g} m segments; ATE {ate} | {chords}")
+        print(f"  {name:9s} median RPE {rpe}, {segment_m:g} m segments; ATE {ate} | {chords}")
         if a.segments and m.detail is not None and len(m.detail.rpe_pairs):
             dt = m.detail
             err = ", ".join(f"{e:.3f}" for e in dt.rpe_errors_pct)
             print(f"            leaderboard segments (ends at GT path m {', '.join(f'{x:.0f}' for x in dt.rpe_distances_m)})"
                   f": |error| % {err}")
     if a.truth:
-        _truth_report(d, be)
+        _truth_report(h, camera, frame_of, be)
 
 
-def _truth_report(d: dict, be) -> None:
+def _truth_report(h, cam, frame_of: dict[int, int], be) -> None:
+    import json
+    from pathlib import Path
+
     from forestslam.datasets.synth.world import ForestWorld, default_calibration
 
-    meta = d["synth"]
-    if not meta:
-        raise SystemExit(f"--truth needs a synthetic bag ({d['bag']} has no .meta.json beside it)")
+    meta_path = Path(h.sequence_path).with_suffix(".meta.json")
+    if not meta_path.is_file():
+        raise SystemExit(f"--truth needs a synthetic bag ({h.sequence_path} has no .meta.json beside it)")
+    meta = json.loads(meta_path.read_text())
     calib = default_calibration(meta["scale"])
     world = ForestWorld(meta["frames"], meta["trajectory"], seed=meta["seed"], scale=meta["scale"],
                         calibration=calib, still_s=meta.get("still_s", 1.0))
-    cam = d["calibration"].rectified_camera
     T_lr = calib.T_left_rectleft
-    frame_of = {kf.id: kf.frame_index for kf in d["keyframes"]}
     tracks = be.tracks
     by_anchor: dict[int, list[int]] = {}
     for lm in tracks.ids():
@@ -203,19 +172,12 @@ def _truth_report(d: dict, be) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("record", help="run the front end over a bag and save what the back end gets")
-    r.add_argument("--bag", required=True)
-    r.add_argument("--out", required=True)
-    r.add_argument("--config", default=None)
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p = sub.add_parser("replay", help="replay a recording through the back end")
-    p.add_argument("recording")
-    p.add_argument("--set", action="append", default=[], metavar="backend.KEY=VALUE")
-    p.add_argument("--truth", action="store_true", help="observation errors against the synthetic world")
-    p.add_argument("--segments", action="store_true", help="print each leaderboard RPE segment's error")
-    a = ap.parse_args()
-    record(a) if a.cmd == "record" else replay(a)
+    ap.add_argument("record", help="a record written by `forest-slam run --record FILE`")
+    ap.add_argument("--config", default=None, help="back-end settings of this config (default: this code's defaults)")
+    ap.add_argument("--set", action="append", default=[], metavar="backend.KEY=VALUE")
+    ap.add_argument("--truth", action="store_true", help="observation errors against the synthetic world")
+    ap.add_argument("--segments", action="store_true", help="print each leaderboard RPE segment's error")
+    replay(ap.parse_args())
 
 
 if __name__ == "__main__":

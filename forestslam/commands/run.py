@@ -137,7 +137,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.rerun is not None and args.rerun.suffix != ".rrd":
         raise UserError(f"--rerun {args.rerun}: a Rerun recording file ends in .rrd")
     metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, overwrite=args.overwrite,
-                           rerun=args.rerun)
+                           rerun=args.rerun, record=args.record)
     print_summary(metrics, args.out)
     return 0
 
@@ -157,5 +157,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rerun", type=Path, metavar="FILE.rrd",
                    help="also write a Rerun recording: images with keypoints, trajectories, keyframes, loops, "
                         "map, per-frame scalars (open with `rerun FILE.rrd`)")
+    p.add_argument("--record", type=Path, metavar="FILE",
+                   help="also write the Tracking stage's output (every frame and keyframe packet, calibration, "
+                        "config, ground truth) into FILE, a versioned .npz that `forest-slam replay` runs the "
+                        "later stages from")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
