@@ -5,9 +5,11 @@ The pipeline only connects the stages (DESIGN.md), each of which takes one packe
   LocalMapping  backend.Backend        Keyframe -> local BA of the keyframe window
   LoopClosing   loop.LoopCloser        Keyframe -> LoopConstraint (-> loop factors, global optimisation)
   MapFusion     mapping.MapFusion      Keyframe -> keyframe cloud; keyframe poses -> fused map
-  Outputs       forestslam.outputs     trajectories, maps, metrics -> files in the run folder
+  Outputs       forestslam.outputs     trajectories, maps, RunMetrics (forestslam.metrics) -> files
 At the end the back end's poses re-anchor every frame (`anchored_trajectory`), and the
-trajectories are evaluated against the ground truth.
+trajectories are evaluated against the ground truth. `run_sequence(record=FILE)` also writes
+Tracking's packets into a record (forestslam.record), from which `replay_record` runs every stage
+after Tracking again.
 
 Every run computes, from the same front-end output, the odometry-only baseline (the original
 Forest SLAM system), the BA-only trajectory (a second back end that never sees loops) and, with
@@ -30,12 +32,12 @@ from tqdm import tqdm
 
 from forestslam.datasets.calibration import StereoCalibration
 from forestslam.config import Config, dump_config
+from forestslam.metrics import RunMetrics, RunTimings
 from forestslam.errors import UserError, caused_by_interrupt
 from forestslam.datasets.trajectory import Trajectory
 from frontend.geometry import inv_T
 from forestslam import outputs
 from frontend.io import write_text_atomic
-from frontend.stats import summary
 from forestslam.record import FrameRecord, Record, RecordHeader, RecordWriter
 from frontend.types import FrameResult, Keyframe, StereoCamera
 
@@ -449,50 +451,32 @@ def _final_trajectories(st: Stages, state: RunState, T_rect_left: np.ndarray
     return cam_traj, kf_poses_by_name
 
 
-def _stage_metrics(cfg: Config, inputs: RunInputs, st: Stages, state: RunState, best: str, out: Path) -> dict[str, Any]:
-    metrics: dict[str, Any] = {
-        "sequence": inputs.sequence, "features": cfg.features.name, "mode": cfg.mode,
-        "frames": len(state.frames), "keyframes": len(state.kf_stamps),
-        "tracking": dict(inputs.tracking),
-        "best_trajectory": best,
-        "unpaired": dict(inputs.unpaired),
-        "stamp_gaps": list(inputs.stamp_gaps),
-    }
+def _stage_metrics(cfg: Config, inputs: RunInputs, st: Stages, state: RunState, best: str, out: Path) -> RunMetrics:
+    """The run's metrics from Tracking and the stages' own statistics (without evaluation and timings)."""
+    m = RunMetrics(inputs.sequence, cfg.features.name, cfg.mode, len(state.frames), len(state.kf_stamps),
+                   dict(inputs.tracking), best, dict(inputs.unpaired), list(inputs.stamp_gaps))
     if st.local_mapping is not None:
-        metrics["backend"] = st.local_mapping.metrics()
+        m.backend = st.local_mapping.metrics()
         if st.ba_only is not None:
-            metrics["backend_ba_only"] = st.ba_only.metrics()
+            m.backend_ba_only = st.ba_only.metrics()
     if st.loop_closing is not None:
-        lm = st.loop_closing.metrics()
-        lm["accepted_loops"] = state.loops
-        metrics["loop"] = lm
+        m.loop = st.loop_closing.metrics()
+        m.loop["accepted_loops"] = state.loops
         outputs.write_json(out / "loop_diagnostics.json", st.loop_closing.diagnostics())
-    return metrics
+    return m
 
 
 def _evaluate_trajectories(cfg: Config, gt: Trajectory, cam_traj: dict[str, Trajectory], st: Stages,
-                           state: RunState, T_left_rect: np.ndarray, metrics: dict[str, Any]) -> None:
+                           state: RunState, T_left_rect: np.ndarray, metrics: RunMetrics) -> None:
     from forestslam.evaluation.trajectory import evaluate, segment_length
 
     seg = segment_length(gt.path_length(), cfg.eval)
-    metrics["rpe_segment_m"] = seg
-    metrics["trajectories"] = {name: evaluate(traj, gt, segment_m=seg, mono=cfg.mode == "mono", name=name)
-                               for name, traj in cam_traj.items()}
+    metrics.rpe_segment_m = seg
+    metrics.trajectories = {name: evaluate(traj, gt, segment_m=seg, mono=cfg.mode == "mono", name=name)
+                            for name, traj in cam_traj.items()}
     if st.loop_closing is not None:
-        metrics["loop"]["ground_truth"] = _loop_ground_truth(state, gt.transformed(T_right=T_left_rect),
-                                                              st.loop_closing, cfg)
-
-
-def _timing_metrics(state: RunState, t_start: float) -> dict[str, Any]:
-    timings: dict[str, Any] = {k: summary(v) for k, v in state.timings.items()}
-    ba_ms = state.timings.get("local_ba_total_ms", [])
-    if ba_ms:
-        n = min(100, max(1, len(ba_ms) // 2))   # the first and last 100 keyframes (halves of shorter runs)
-        timings["local_ba_first_last"] = {
-            "n_each": n, "first_median_ms": float(np.median(ba_ms[:n])), "last_median_ms": float(np.median(ba_ms[-n:]))}
-    timings["total_s"] = time.perf_counter() - t_start
-    timings["fps"] = len(state.frames) / max(timings["total_s"], 1e-9)
-    return timings
+        metrics.loop["ground_truth"] = _loop_ground_truth(state, gt.transformed(T_right=T_left_rect),
+                                                           st.loop_closing, cfg)
 
 
 @dataclass
@@ -588,22 +572,22 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
         _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
     if st.map_fusion is not None:
         t0 = time.perf_counter()
-        metrics["map"] = outputs.write_maps(cfg, st.map_fusion, kf_poses_by_name, best, out, inputs.sequence_path,
+        metrics.map = outputs.write_maps(cfg, st.map_fusion, kf_poses_by_name, best, out, inputs.sequence_path,
                                             cam_traj, gt, camera)
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
     if st.map_skipped:
-        metrics["map"] = {"skipped": st.map_skipped}
-    metrics["timings"] = _timing_metrics(state, t_start)
-    metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        metrics.map = {"skipped": st.map_skipped}
+    metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start)
+    metrics.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)
     outputs.write_plots(out, cam_traj, gt, [(lp["i"], lp["j"]) for lp in state.loops], state.kf_frame_index,
-                        metrics)
+                        metrics.to_dict())
     if recorder is not None:
         gt_w = None if gt is None else gt.transformed(T_left=inv_T(outputs.alignment_transform(cam_traj[best], gt)))
         recorder.log_final(cam_traj, ground_truth=gt_w, keyframe_poses=kf_poses_by_name, best=best,
                            loops=[(lp["i"], lp["j"]) for lp in state.loops], map_ply=out / "map.ply")
-    outputs.write_json(out / "metrics.json", metrics)
+    outputs.write_json(out / "metrics.json", metrics.to_dict())
     outputs.write_report(out)
-    log.info("run finished in %.1f s", metrics["timings"]["total_s"])
-    return outputs.plain(metrics)
+    log.info("run finished in %.1f s", metrics.timings.total_s)
+    return outputs.plain(metrics.to_dict())

@@ -1,0 +1,84 @@
+"""RunMetrics: what one run measured, the packet the pipeline hands the Outputs (metrics.json).
+
+The stages report their own statistics (`Backend.metrics`, `LoopCloser.metrics`, the map's
+numbers) as JSON-ready dicts; this packet types the run's level above them and keeps the order
+of metrics.json's keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from frontend.stats import summary
+
+
+@dataclass
+class LocalBAFirstLast:
+    """Median local-BA time of the first and the last `n_each` keyframes (does BA time grow?)."""
+
+    n_each: int
+    first_median_ms: float
+    last_median_ms: float
+
+
+@dataclass
+class RunTimings:
+    """Timing summaries ({n, median, p95, mean, max}, ms) per timed step, and the run's total."""
+
+    steps: dict[str, dict[str, Any]]          # e.g. "track_ms", "local_ba_total_ms", "mapping_ms"
+    total_s: float
+    fps: float                                # tracked frames per second of the whole run
+    local_ba_first_last: LocalBAFirstLast | None = None
+
+    @classmethod
+    def from_samples(cls, samples: dict[str, list[float]], n_frames: int, total_s: float) -> "RunTimings":
+        """The summaries of every step's samples (ms); the first and last 100 keyframes' local BA
+        (halves of shorter runs)."""
+        first_last = None
+        ba_ms = samples.get("local_ba_total_ms", [])
+        if ba_ms:
+            n = min(100, max(1, len(ba_ms) // 2))
+            first_last = LocalBAFirstLast(n, float(np.median(ba_ms[:n])), float(np.median(ba_ms[-n:])))
+        return cls({k: summary(v) for k, v in samples.items()}, total_s, n_frames / max(total_s, 1e-9), first_last)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = dict(self.steps)
+        if self.local_ba_first_last is not None:
+            out["local_ba_first_last"] = dict(self.local_ba_first_last.__dict__)
+        out["total_s"] = self.total_s
+        out["fps"] = self.fps
+        return out
+
+
+@dataclass
+class RunMetrics:
+    """One run's numbers; `to_dict` is metrics.json (fields that are None are left out)."""
+
+    sequence: str
+    features: str
+    mode: str
+    frames: int
+    keyframes: int
+    tracking: dict[str, Any]                  # the tracker's counters
+    best_trajectory: str                      # slam, ba or odometry: what trajectory_optimised.tum holds
+    unpaired: dict[str, Any]                  # the sequence reader's counters
+    stamp_gaps: list[dict[str, Any]] = field(default_factory=list)
+    backend: dict[str, Any] | None = None             # LocalMapping (backend.Backend.metrics)
+    backend_ba_only: dict[str, Any] | None = None     # the BA-only back end, which never sees a loop
+    loop: dict[str, Any] | None = None                # LoopClosing, + accepted_loops and ground_truth
+    rpe_segment_m: float | None = None                # with ground truth
+    trajectories: dict[str, Any] | None = None        # name -> evaluation.trajectory.TrajectoryMetrics
+    map: dict[str, Any] | None = None                 # point counts and evaluation, or why skipped
+    timings: RunTimings | None = None
+    peak_rss_mb: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is not None:
+                out[f.name] = v.to_dict() if isinstance(v, RunTimings) else v
+        return out
