@@ -18,6 +18,7 @@ from gtsam.symbol_shorthand import L, X
 
 from backend.config import BackendConfig
 from backend.tracks import Tracks
+from frontend.geometry import project_stereo
 from frontend.types import StereoCamera
 
 log = logging.getLogger(__name__)
@@ -160,10 +161,7 @@ def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[
         meas[r] = (o.uL, o.uR, o.v)
     p_c = np.einsum("nji,nj->ni", R, P - t)          # R^T (p_w - t): world -> camera
     z = p_c[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uL = camera.fx * p_c[:, 0] / z + camera.cx
-        v = camera.fy * p_c[:, 1] / z + camera.cy
-        uR = uL - camera.fx * camera.baseline / z
+    uL, v, uR = project_stereo(camera, p_c)
     stereo = ~np.isnan(meas[:, 1])
     e = np.stack([uL - meas[:, 0], np.where(stereo, uR - meas[:, 1], 0.0), v - meas[:, 2]], axis=1) / sigma
     chi2 = np.sum(e * e, axis=1)

@@ -126,7 +126,7 @@ def write_maps(cfg: Config, map_fusion, kf_poses_by_name: dict[str, dict[int, np
     best_pts = np.asarray(best_pcd.points)
     best_rgb = (np.asarray(best_pcd.colors) * 255).round().astype(np.uint8)
     if cfg.mapping.write_bag:
-        from mapping.rosout import bag_name, write_slam_bag
+        from forestslam.reporting.slambag import bag_name, write_slam_bag
 
         fmt = cfg.mapping.bag_format
         write_slam_bag(out / bag_name(fmt), {k: (t.stamps, t.poses) for k, t in cam_traj.items()}, best_pts, best_rgb,

@@ -23,6 +23,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from forestslam.reporting.tables import markdown_table
+
 log = logging.getLogger(__name__)
 
 LOG_NAME = "task.log"
@@ -256,11 +258,9 @@ def rows_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             return "—"
         if isinstance(v, float):
             return f"{v:.3f}"
-        return str(v).replace("|", "\\|").replace("\n", " ")
+        return str(v)
 
-    lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
-    lines += ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+    return markdown_table(cols, [[cell(r.get(c)) for c in cols] for r in rows]) + "\n"
 
 
 def relocate_results(results: Sequence[SweepResult], tmp: Path, out: Path) -> list[SweepResult]:
@@ -332,9 +332,7 @@ def _cell(r: SweepResult | None, trajectory: str, key: str) -> str:
 
 
 def _md(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    out = ["| " + " | ".join(headers) + " |", "| " + " | ".join("---" for _ in headers) + " |"]
-    out += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(out) + "\n"
+    return markdown_table(headers, rows) + "\n"
 
 
 def _mean(vals: Sequence[float | None]) -> float | None:

@@ -34,11 +34,24 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
 
 
-def project(K: np.ndarray, points_c: np.ndarray) -> np.ndarray:
-    """Pinhole projection of (N,3) camera-frame points to (N,2) pixels (no distortion)."""
+def project(K: np.ndarray, points_c: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+    """Pinhole projection of (N,3) camera-frame points to (N,2) pixels (no distortion):
+    u = fx x / z + cx, v = fy y / z + cy. `z`: the depths to divide by instead of the points' own
+    (e.g. a copy kept away from 0). Points at z <= 0 give inf, NaN or mirrored pixels, for the
+    caller to mask. The one pinhole projection of every stage."""
     p = np.asarray(points_c, dtype=float).reshape(-1, 3)
-    uv = p[:, :2] / p[:, 2:3]
-    return uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    z = p[:, 2] if z is None else z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
+
+
+def project_stereo(camera, points_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(uL, v, uR) of (N,3) points in the left camera of a rectified pair (frontend.types.StereoCamera):
+    `project` into the left image, and uR = uL - fx baseline / z."""
+    p = np.asarray(points_c, dtype=float).reshape(-1, 3)
+    uv = project(camera.K, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return uv[:, 0], uv[:, 1], uv[:, 0] - camera.fx * camera.baseline / p[:, 2]
 
 
 def back_project(K: np.ndarray, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:

@@ -1,5 +1,8 @@
 """Camera pose from 3D-2D correspondences: PnP inside RANSAC, then Levenberg-Marquardt on the inliers.
 
+`ransac_pnp` and `refine_lm` are the one PnP and LM refinement of the system (the tracker's
+`solve_pnp` and loop verification use them).
+
 Two back ends with the same result packet: OpenCV's solvePnPRansac (the original system's
 settings: confidence 0.99, 1000 iterations, 1 px, iterative/LM refinement, at least 6 points)
 and pycolmap's LO-RANSAC absolute-pose estimator with its non-linear refinement.
@@ -14,7 +17,7 @@ import cv2
 import numpy as np
 
 from frontend.config import OdometryConfig
-from frontend.geometry import make_T
+from frontend.geometry import make_T, project
 
 log = logging.getLogger(__name__)
 
@@ -34,9 +37,7 @@ def reprojection_errors(T_cur_ref: np.ndarray, points_ref: np.ndarray, uv: np.nd
     """(N,) pixel distances between `uv` and the projections of `points_ref`; inf behind the camera."""
     p = points_ref @ T_cur_ref[:3, :3].T + T_cur_ref[:3, 3]
     z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
-    err = np.linalg.norm(proj - uv, axis=1)
+    err = np.linalg.norm(project(K, p) - uv, axis=1)
     err[~(z > 1e-9)] = np.inf
     return err
 
@@ -49,27 +50,54 @@ def _finish(T: np.ndarray, points: np.ndarray, uv: np.ndarray, K: np.ndarray, cf
     return PnPResult(n >= cfg.min_points, T, inl, n, rmse)
 
 
-def _refine_lm(points: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, cfg: OdometryConfig) -> np.ndarray:
-    """LM refinement on the inliers of T, re-selecting inliers once after the first refinement."""
-    for _ in range(2):
-        inl = reprojection_errors(T, points, uv, K) <= cfg.pnp_reprojection_px
-        if inl.sum() < max(cfg.min_points, 4):
-            return T
-        rvec, _ = cv2.Rodrigues(T[:3, :3])
-        tvec = T[:3, 3].reshape(3, 1).copy()
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
-        rvec, tvec = cv2.solvePnPRefineLM(points[inl], uv[inl], K, None, rvec, tvec, crit)
+_LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
+
+
+def ransac_pnp(points: np.ndarray, uv: np.ndarray, K: np.ndarray, iterations: int, threshold_px: float,
+               confidence: float, flags: int, min_inliers: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """OpenCV's PnP-RANSAC with the minimal solver `flags`: (rvec, tvec, inlier mask), or None with
+    fewer than `min_inliers` inliers. `points` (N,3) and `uv` (N,2) float64, no distortion."""
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, uv, K, None, iterationsCount=int(iterations),
+                                                 reprojectionError=float(threshold_px),
+                                                 confidence=float(confidence), flags=flags)
+    if not ok or inliers is None or len(inliers) < min_inliers:
+        return None
+    mask = np.zeros(len(uv), bool)
+    mask[inliers.ravel()] = True
+    return rvec, tvec, mask
+
+
+def refine_lm(points: np.ndarray, uv: np.ndarray, K: np.ndarray, T: np.ndarray, threshold_px: float,
+              min_inliers: int, *, inliers: np.ndarray | None = None, rvec: np.ndarray | None = None,
+              tvec: np.ndarray | None = None, rounds: int = 2) -> tuple[np.ndarray, bool]:
+    """Levenberg-Marquardt (OpenCV solvePnPRefineLM) of the pose T_cur_ref on its inliers, `rounds`
+    times, re-selecting the inliers (reprojection error <= `threshold_px`) from each refined pose.
+
+    `inliers`: the first round's (default: selected from T). `rvec`/`tvec`: T's own parameters
+    from the solver; given, LM continues from them round after round, else each round starts from
+    the pose matrix. Returns (T, ok); not ok (T as far as it got) when fewer than `min_inliers`
+    inliers are left."""
+    carry = rvec is not None and tvec is not None
+    for r in range(rounds):
+        if inliers is None or r > 0:
+            inliers = reprojection_errors(T, points, uv, K) <= threshold_px
+        if inliers.sum() < min_inliers:
+            return T, False
+        if not carry:
+            rvec, _ = cv2.Rodrigues(T[:3, :3])
+            tvec = T[:3, 3].reshape(3, 1).copy()
+        rvec, tvec = cv2.solvePnPRefineLM(points[inliers], uv[inliers], K, None, rvec, tvec, _LM_CRITERIA)
         T = make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
-    return T
+    return T, True
 
 
 def _solve_opencv(points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: OdometryConfig) -> np.ndarray | None:
     # SOLVEPNP_ITERATIVE: EPnP on the minimal samples, LM on the consensus set (OpenCV's scheme)
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        points, uv, K, None, iterationsCount=int(cfg.pnp_iterations), reprojectionError=float(cfg.pnp_reprojection_px),
-        confidence=float(cfg.pnp_confidence), flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok or inliers is None or len(inliers) < cfg.min_points:
+    found = ransac_pnp(points, uv, K, cfg.pnp_iterations, cfg.pnp_reprojection_px, cfg.pnp_confidence,
+                       cv2.SOLVEPNP_ITERATIVE, cfg.min_points)
+    if found is None:
         return None
+    rvec, tvec, _ = found
     return make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
 
 
@@ -122,7 +150,7 @@ def solve_pnp(points_ref: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: Odomet
     if backend == "opencv":
         T = _solve_opencv(P, X, K, cfg)
         if T is not None and cfg.pnp_refine:
-            T = _refine_lm(P, X, K, T, cfg)
+            T, _ = refine_lm(P, X, K, T, cfg.pnp_reprojection_px, max(cfg.min_points, 4))
     elif backend == "pycolmap":
         T = _solve_pycolmap(P, X, K, cfg)
     else:

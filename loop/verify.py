@@ -20,7 +20,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from frontend.geometry import inv_T, make_T, rotation_angle_deg, transform_points
+from frontend.geometry import inv_T, make_T, project, rotation_angle_deg, transform_points
+from frontend.pnp import ransac_pnp, refine_lm
 from frontend.types import Features, LoopConstraint, StereoCamera, StereoPoints
 from loop.config import LoopConfig
 
@@ -54,44 +55,33 @@ class Verification:
 
 
 def _solve_pnp(points_ref: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: LoopConfig):
-    """T_cur_ref and its inlier mask: OpenCV RANSAC with the AP3P minimal solver, then LM on the
-    inliers (twice, re-selecting inliers). AP3P rather than frontend.pnp's EPnP/iterative
-    solver: a wrong candidate (few inliers, RANSAC runs all its iterations) costs ~3x less."""
+    """T_cur_ref: OpenCV RANSAC with the AP3P minimal solver, then LM on the inliers (twice,
+    re-selecting inliers; frontend.pnp). AP3P rather than the tracker's EPnP/iterative solver: a
+    wrong candidate (few inliers, RANSAC runs all its iterations) costs ~3x less."""
     P = np.ascontiguousarray(points_ref, np.float64)
     X = np.ascontiguousarray(uv, np.float64)
     thr = float(cfg.pnp_reprojection_px)
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(P, X, K, None, iterationsCount=int(cfg.pnp_iterations),
-                                                 reprojectionError=thr, confidence=float(cfg.pnp_confidence),
-                                                 flags=cv2.SOLVEPNP_AP3P)
-    if not ok or inliers is None or len(inliers) < 6:
+    found = ransac_pnp(P, X, K, int(cfg.pnp_iterations), thr, float(cfg.pnp_confidence), cv2.SOLVEPNP_AP3P, 6)
+    if found is None:
         return None
-    inl = np.zeros(len(X), bool)
-    inl[inliers.ravel()] = True
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
-    for _ in range(2):
-        if inl.sum() < 6:
-            return None
-        rvec, tvec = cv2.solvePnPRefineLM(P[inl], X[inl], K, None, rvec, tvec, crit)
-        T = make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
-        uvp, z = _reproj(T, P, K)
-        inl = (np.linalg.norm(uvp - X, axis=1) <= thr) & (z > 0)
-    return T if np.all(np.isfinite(T)) else None
+    rvec, tvec, inl = found
+    T, ok = refine_lm(P, X, K, make_T(cv2.Rodrigues(rvec)[0], tvec.ravel()), thr, 6, inliers=inl,
+                      rvec=rvec, tvec=tvec)
+    return T if ok and np.all(np.isfinite(T)) else None
 
 
 def _reproj(T_c_r: np.ndarray, P_r: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels of reference points in the current camera, and their depth there."""
     X = transform_points(T_c_r, P_r)
     z = X[:, 2]
-    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    uv = np.stack([K[0, 0] * X[:, 0] / zs + K[0, 2], K[1, 1] * X[:, 1] / zs + K[1, 2]], axis=1)
-    return uv, z
+    return project(K, X, np.where(np.abs(z) < 1e-9, 1e-9, z)), z
 
 
 def refine_stereo(T_c_r: np.ndarray, P_r: np.ndarray, uvl: np.ndarray, ur: np.ndarray,
                   camera: StereoCamera, huber_px: float = 1.0) -> np.ndarray:
     """Refine T_c_r on the stereo reprojection error (uL, v, uR) of reference points P_r observed
     at (uvl, ur) in the current rectified stereo pair (NaN ur: mono residual only)."""
-    fx, fy, cx, cy, b = camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline
+    K, b = camera.K, camera.baseline
     has_r = np.isfinite(ur)
     R0 = T_c_r[:3, :3]
     x0 = np.concatenate([Rotation.from_matrix(R0).as_rotvec(), T_c_r[:3, 3]])
@@ -100,10 +90,9 @@ def refine_stereo(T_c_r: np.ndarray, P_r: np.ndarray, uvl: np.ndarray, ur: np.nd
         R = Rotation.from_rotvec(x[:3]).as_matrix()
         X = P_r @ R.T + x[3:]
         z = np.maximum(X[:, 2], 1e-6)
-        u = fx * X[:, 0] / z + cx
-        v = fy * X[:, 1] / z + cy
-        r_u = fx * (X[:, 0] - b) / z + cx
-        out = [u - uvl[:, 0], v - uvl[:, 1], np.where(has_r, r_u - np.nan_to_num(ur), 0.0)]
+        uv = project(K, X, z)
+        r_u = project(K, X - np.array([b, 0.0, 0.0]), z)[:, 0]     # the right camera, b along x
+        out = [uv[:, 0] - uvl[:, 0], uv[:, 1] - uvl[:, 1], np.where(has_r, r_u - np.nan_to_num(ur), 0.0)]
         return np.concatenate(out)
 
     sol = least_squares(res, x0, loss="huber", f_scale=huber_px, method="trf", max_nfev=50)

@@ -42,7 +42,7 @@ class MappingConfig(BaseModel):
     lidar_max_range_m: float = Field(30.0, gt=0)
     # --- outputs ------------------------------------------------------------------------------
     write_bag: bool = True
-    # slam.bag as ROS1, or a ROS 2 bag folder slam_bag/ (sqlite3 .db3 or .mcap storage); mapping.rosout
+    # slam.bag as ROS1, or a ROS 2 bag folder slam_bag/ (sqlite3 .db3 or .mcap storage); forestslam.reporting.slambag
     bag_format: Literal["ros1", "ros2-sqlite3", "mcap"] = "ros1"
     bag_path_snapshots: int = Field(1, ge=1)         # Path messages per trajectory in slam.bag (growing)
 

@@ -17,7 +17,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from frontend.geometry import inv_T, rotation_angle_deg, transform_points
+from frontend.geometry import inv_T, project, rotation_angle_deg, transform_points
 from frontend.types import StereoCamera
 from mapping.cloud import to_o3d
 
@@ -150,6 +150,7 @@ def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoC
     s = float(downscale)
     fx, fy, cx, cy = camera.fx / s, camera.fy / s, (camera.cx + 0.5) / s - 0.5, (camera.cy + 0.5) / s - 0.5
     W, H = int(np.ceil(camera.width / s)), int(np.ceil(camera.height / s))
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     for T in poses:
         idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
         if len(idx) == 0:
@@ -158,7 +159,8 @@ def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoC
         z = pc[:, 2]
         front = z > min_depth_m
         idx, pc, z = idx[front], pc[front], z[front]
-        uf, vf = fx * pc[:, 0] / z + cx, fy * pc[:, 1] / z + cy
+        uv = project(K, pc)
+        uf, vf = uv[:, 0], uv[:, 1]
         u, v = np.floor(uf + 0.5).astype(np.int64), np.floor(vf + 0.5).astype(np.int64)
         r = np.minimum(np.floor(gt_spacing_m * fx / (2 * z) + 0.5).astype(np.int64), max_splat_px)
         inside = (u >= -r) & (u < W + r) & (v >= -r) & (v < H + r)

@@ -391,7 +391,7 @@ def test_slam_bag_reads_back_with_paths_and_the_map(tmp_path):
     from rosbags.typesys import Stores, get_typestore
 
     from mapping.lidar import pointcloud2_fields
-    from mapping.rosout import write_slam_bag
+    from forestslam.reporting.slambag import write_slam_bag
 
     def traj(n, dz):
         stamps = 100.0 + 0.1 * np.arange(n)
@@ -557,7 +557,7 @@ def test_slam_bag_in_each_format_reads_back_with_anyreader(tmp_path, fmt):
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    from mapping.rosout import bag_name, write_slam_bag
+    from forestslam.reporting.slambag import bag_name, write_slam_bag
 
     stamps = 100.0 + 0.1 * np.arange(12)
     poses = np.stack([make_T(_rot(0, 3 * k, 0), [0.2 * k, 0.0, 0.1]) for k in range(12)])

@@ -86,14 +86,10 @@ def table(rows: list[dict]) -> str:
         ["peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
     head = ["sequence", "features", "frames", "kf", "frames/s", "x real time"] + \
         [f"{s} ms (med/p95)" for _, s in STAGES] + ["peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for r in rows:
-        vals = []
-        for c in cols:
-            nd = 4 if c.startswith("ate_") else (2 if c in ("fps", "rt_factor") else 0)
-            vals.append(fmt(r.get(c), nd))
-        lines.append("| " + " | ".join(vals) + " |")
-    return "\n".join(lines)
+    from forestslam.reporting.tables import markdown_table
+
+    nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "rt_factor") else 0) for c in cols}
+    return markdown_table(head, [[fmt(r.get(c), nd[c]) for c in cols] for r in rows])
 
 
 def main() -> int:

@@ -8,6 +8,8 @@ import json
 import math
 from pathlib import Path
 
+from forestslam.reporting.tables import markdown_table
+
 JSON_NAME = "match_eval.json"
 
 
@@ -114,16 +116,17 @@ def _print(args, report, results, out: Path) -> int:
         return 0
     print(f"features: {fe_name} ({fe_device})  threshold: {args.threshold_px:g} px  step: {args.step}"
           + (f"  blur: {report['blur_kernel']}" if report["blur_kernel"] > 1 else ""))
-    print("| sequence | pairs | keypoints | matches | correct | precision | matching score | median error px |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = []
     for r in results:
         s = r.summary()
-        print(f"| {s['sequence']} | {s['n_pairs']} | {s['mean_keypoints']:.0f} | {s['mean_matches']:.0f} | "
-              f"{s['mean_correct']:.0f} | {_fmt(s['precision'])} | {_fmt(s['matching_score'])} | "
-              f"{_fmt(s['median_error_px'], 2)} |")
+        rows.append([s["sequence"], s["n_pairs"], f"{s['mean_keypoints']:.0f}", f"{s['mean_matches']:.0f}",
+                     f"{s['mean_correct']:.0f}", _fmt(s["precision"]), _fmt(s["matching_score"]),
+                     _fmt(s["median_error_px"], 2)])
     a = report["average"]
     if len(results) > 1:
-        print(f"| average ({a['n_sequences']} sequences) | {a['n_pairs']} | | | | {_fmt(a['precision'])} | "
-              f"{_fmt(a['matching_score'])} | |")
+        rows.append([f"average ({a['n_sequences']} sequences)", a["n_pairs"], "", "", "", _fmt(a["precision"]),
+                     _fmt(a["matching_score"]), ""])
+    print(markdown_table(["sequence", "pairs", "keypoints", "matches", "correct", "precision", "matching score",
+                          "median error px"], rows))
     print(f"wrote {out / JSON_NAME}" + (f" and {sum(len(r.images) for r in results)} match pictures" if args.images else ""))
     return 0

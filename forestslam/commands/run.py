@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from forestslam.errors import UserError
+from forestslam.reporting.tables import markdown_table
 
 
 def add_common_run_args(p: argparse.ArgumentParser) -> None:
@@ -56,8 +57,7 @@ def _fmt(v: Any, nd: int = 3) -> str:
 def summary_table(metrics: dict[str, Any]) -> str:
     """Markdown table, one row per trajectory (odometry-only, BA-only, full SLAM)."""
     labels = {"odometry": "odometry only (baseline)", "ba": "BA only", "slam": "full SLAM (BA + loops)"}
-    rows = ["| trajectory | median RPE % | mean RPE % | median RPE % all pairs | ATE RMSE m | ATE % of path |",
-            "| --- | --- | --- | --- | --- | --- |"]
+    rows = []
     trajs = metrics.get("trajectories") or {}
     for name in ("odometry", "ba", "slam"):
         m = trajs.get(name)
@@ -66,9 +66,10 @@ def summary_table(metrics: dict[str, Any]) -> str:
         ate = m.get("ate_rmse_m")
         length = m.get("path_length_m") or 0.0
         pct = 100.0 * ate / length if (ate is not None and length) else None
-        rows.append(f"| {labels[name]} | {_fmt(m.get('rpe_median_pct'))} | {_fmt(m.get('rpe_mean_pct'))} | "
-                    f"{_fmt(m.get('rpe_all_pairs_median_pct'))} | {_fmt(ate, 4)} | {_fmt(pct)} |")
-    return "\n".join(rows)
+        rows.append([labels[name], _fmt(m.get("rpe_median_pct")), _fmt(m.get("rpe_mean_pct")),
+                     _fmt(m.get("rpe_all_pairs_median_pct")), _fmt(ate, 4), _fmt(pct)])
+    return markdown_table(["trajectory", "median RPE %", "mean RPE %", "median RPE % all pairs", "ATE RMSE m",
+                           "ATE % of path"], rows)
 
 
 def print_summary(metrics: dict[str, Any], out: Path) -> None:

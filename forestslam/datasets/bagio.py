@@ -101,7 +101,8 @@ def header_stamp_s(header: Any) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
-def _header(stamp_s: float, frame_id: str, version: BagVersion, seq: int = 0):
+def header_msg(stamp_s: float, frame_id: str, version: BagVersion, seq: int = 0):
+    """A `std_msgs/Header` (ROS 2 headers have no `seq`)."""
     ts = typestore_for(version)
     sec, nsec = stamp_to_sec_nsec(stamp_s)
     Time = ts.types["builtin_interfaces/msg/Time"]
@@ -151,7 +152,7 @@ def image_msg(stamp_s: float, rgb: np.ndarray, encoding: str = "rgb8", frame_id:
         row = np.concatenate([row, np.zeros((h, int(pad_bytes)), np.uint8)], axis=1)
     ts = typestore_for(version)
     Image = ts.types[IMAGE_TYPE]
-    return Image(header=_header(stamp_s, frame_id, version, seq), height=h, width=w, encoding=encoding,
+    return Image(header=header_msg(stamp_s, frame_id, version, seq), height=h, width=w, encoding=encoding,
                  is_bigendian=0, step=int(row.shape[1]), data=np.ascontiguousarray(row).reshape(-1))
 
 
@@ -167,7 +168,7 @@ def pose_stamped_msg(stamp_s: float, T_w_x: np.ndarray, frame_id: str = "world",
     PoseStamped = ts.types[POSE_STAMPED_TYPE]
     pose = Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
                 orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
-    return PoseStamped(header=_header(stamp_s, frame_id, version, seq), pose=pose)
+    return PoseStamped(header=header_msg(stamp_s, frame_id, version, seq), pose=pose)
 
 
 def pose_from_msg(msg: Any) -> np.ndarray:
@@ -221,16 +222,21 @@ class BagWriter:
         with BagWriter("out.bag") as bag:
             bag.write("/gt_poses", pose_stamped_msg(t, T), t)
 
-    `version="ros1"` writes a `.bag` file; `"ros2"` a bag directory (sqlite3 storage). Nothing
-    appears at `path` unless the `with` block finishes without an error.
+    `version="ros1"` writes a `.bag` file; `"ros2"` a bag directory (rosbag2 metadata version 8,
+    `storage` sqlite3 or mcap). `callerid`: the ROS1 connections' caller id. Nothing appears at
+    `path` unless the `with` block finishes without an error. The one bag writer of the system
+    (stereo bags, the run's slam bag).
     """
 
-    def __init__(self, path: str | os.PathLike, version: BagVersion = "ros1") -> None:
+    def __init__(self, path: str | os.PathLike, version: BagVersion = "ros1", *,
+                 storage: Literal["sqlite3", "mcap"] = "sqlite3", callerid: str | None = None) -> None:
         self.path = Path(path)
         self.version: BagVersion = version
         self.typestore = typestore_for(version)
         if version == "ros1" and self.path.suffix != ".bag":
             raise BagError(f"{self.path}: a ROS1 bag file name must end in .bag (rosbags readers rely on it)")
+        self.storage = storage
+        self.callerid = callerid
         self._cm: contextlib.AbstractContextManager | None = None
         self._writer = None
         self._conns: dict[str, Any] = {}
@@ -238,7 +244,7 @@ class BagWriter:
 
     def __enter__(self) -> "BagWriter":
         from rosbags.rosbag1 import Writer as Writer1
-        from rosbags.rosbag2 import Writer as Writer2
+        from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 
         if self.version == "ros1":
             self._cm = atomic_path(self.path)
@@ -247,7 +253,8 @@ class BagWriter:
         else:
             self._cm = _atomic_dir(self.path)
             tmp = self._cm.__enter__()
-            self._writer = Writer2(tmp, version=8)
+            plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
+            self._writer = Writer2(tmp, version=8, storage_plugin=plugin)
         try:
             self._writer.open()
         except BaseException:
@@ -267,14 +274,20 @@ class BagWriter:
         self._writer = None
         return False
 
-    def connection(self, topic: str, msgtype: str):
-        """The connection of `topic`, added on first use (one message type per topic)."""
+    def connection(self, topic: str, msgtype: str, latched: bool = False):
+        """The connection of `topic`, added on first use (one message type per topic); `latched`:
+        a latched topic (ROS1 latching, ROS 2 transient-local QoS)."""
         msgtype = normalize_msgtype(msgtype)
         conn = self._conns.get(topic)
         if conn is None:
             if self._writer is None:
                 raise RuntimeError("BagWriter is not open (use it as a context manager)")
-            conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore)
+            kw: dict[str, Any] = {}
+            if self.version == "ros1":
+                kw.update({"latching": 1} if latched else {}, **({"callerid": self.callerid} if self.callerid else {}))
+            elif latched:
+                kw["offered_qos_profiles"] = [_latched_qos()]
+            conn = self._writer.add_connection(topic, msgtype, typestore=self.typestore, **kw)
             self._conns[topic] = conn
             self.counts[topic] = 0
         elif normalize_msgtype(conn.msgtype) != msgtype:
@@ -286,12 +299,13 @@ class BagWriter:
             return self.typestore.serialize_ros1(msg, msgtype)
         return self.typestore.serialize_cdr(msg, msgtype)
 
-    def write(self, topic: str, msg: Any, stamp_s: float | None = None, msgtype: str | None = None) -> None:
+    def write(self, topic: str, msg: Any, stamp_s: float | None = None, msgtype: str | None = None,
+              latched: bool = False) -> None:
         """Write `msg` on `topic`; the bag time is `stamp_s` or the message header's stamp."""
         msgtype = normalize_msgtype(msgtype or msg.__msgtype__)
         if stamp_s is None:
             stamp_s = header_stamp_s(msg.header)
-        conn = self.connection(topic, msgtype)
+        conn = self.connection(topic, msgtype, latched)
         self._writer.write(conn, stamp_to_ns(stamp_s), self.serialize(msg, msgtype))
         self.counts[topic] += 1
 
@@ -301,6 +315,17 @@ class BagWriter:
 
     def pose_stamped_msg(self, stamp_s: float, T_w_x: np.ndarray, frame_id: str = "world", **kw):
         return pose_stamped_msg(stamp_s, T_w_x, frame_id, version=self.version, **kw)
+
+
+def _latched_qos():
+    """The QoS of a latched ROS 2 topic (reliable, transient local, keep last 1)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    never = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL, deadline=never, lifespan=never,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=never,
+               avoid_ros_namespace_conventions=False)
 
 
 def write_stereo_bag(path: str | os.PathLike, frames: Iterable[tuple[float, np.ndarray, np.ndarray]],

@@ -40,6 +40,7 @@ import numpy as np
 
 from forestslam.config import EvalConfig
 from forestslam.datasets.trajectory import Trajectory
+from forestslam.reporting.tables import markdown_table
 
 log = logging.getLogger(__name__)
 
@@ -335,8 +336,7 @@ def metrics_table_markdown(rows: Iterable[TrajectoryMetrics | Mapping[str, Any]]
     rows = list(rows)
     headers, body, notes = table_cells(rows, columns)
     seg = {_as_dict(r).get("segment_m") for r in rows} - {None}
-    lines = ["| " + " | ".join(headers) + " |", "| " + " | ".join("---" for _ in headers) + " |"]
-    lines += ["| " + " | ".join(c) + " |" for c in body]
+    lines = [markdown_table(headers, body)]
     if seg:
         lines.append("")
         lines.append("RPE: point_distance_error_ratio over " + ", ".join(f"{s:g}" for s in sorted(seg))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from frontend.geometry import back_project, inv_T, make_T, transform_points
+from frontend.geometry import back_project, inv_T, make_T, project_stereo, transform_points
 from frontend.types import Features, Keyframe, Matches, StereoCamera, StereoPoints
 
 
@@ -77,10 +77,7 @@ def make_sequence(poses_true: list[np.ndarray], points_w: np.ndarray, camera: St
     for k, T in enumerate(poses_true):
         p_c = transform_points(inv_T(T), points_w)
         z = p_c[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = camera.fx * p_c[:, 0] / z + camera.cx
-            v = camera.fy * p_c[:, 1] / z + camera.cy
-        ur = u - fb / z
+        u, v, ur = project_stereo(camera, p_c)
         vis = ((z > depth_range_m[0]) & (z < depth_range_m[1]) & (u >= 0) & (u <= camera.width - 1)
                & (v >= 0) & (v <= camera.height - 1) & (ur >= 0))
         ids = rng.permutation(np.flatnonzero(vis))
