@@ -1,7 +1,7 @@
 """Place recognition: a keyframe database answering "which earlier keyframes look like this one?".
 
-The vocabulary (visual-word centres) is learned from the sequence itself by k-means over the
-descriptors of the first keyframes and re-learned as the database grows (until
+The vocabulary (visual-word centres) is learned from the sequence itself by k-means (OpenCV's)
+over the descriptors of the first keyframes and re-learned as the database grows (until
 `vocab_max_kf`). Two place descriptors over that vocabulary:
 
 - `vlad` (default): VLAD — per-word sums of descriptor residuals, signed square root,
@@ -19,6 +19,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import sparse
 
@@ -78,36 +79,16 @@ def _group_sums(x: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
     return np.asarray(M @ x, np.float32)
 
 
-def kmeans(x: np.ndarray, k: int, iterations: int, seed: int, init_sample: int = 4000) -> np.ndarray:
-    """k-means (k-means++ seeding on a subsample, then Lloyd iterations with BLAS distances);
-    (k,D) float32 centres. An empty cluster is re-seeded at the point farthest from its centre."""
-    x = np.asarray(x, np.float32)
+def kmeans(x: np.ndarray, k: int, iterations: int, seed: int) -> np.ndarray:
+    """(k,D) float32 centres of the rows of x: OpenCV's k-means (k-means++ seeding, at most
+    `iterations` Lloyd steps, an empty cluster re-seeded at a far point). Seeded through OpenCV's
+    RNG of the calling thread, so a sequence gets the same vocabulary at every run and thread count."""
+    x = np.ascontiguousarray(x, np.float32)
     k = min(k, len(x))
-    rng = np.random.default_rng(seed)
-    s = x[rng.choice(len(x), min(len(x), init_sample), replace=False)]
-    centres = np.empty((k, x.shape[1]), np.float32)
-    centres[0] = s[rng.integers(len(s))]
-    ss = (s * s).sum(1)
-    d2 = _sq_dists(s, centres[:1], ss)[:, 0]
-    for c in range(1, k):
-        p = d2 / d2.sum() if d2.sum() > 0 else None
-        centres[c] = s[rng.choice(len(s), p=p)]
-        d2 = np.minimum(d2, _sq_dists(s, centres[c:c + 1], ss)[:, 0])
-    xx = (x * x).sum(1)
-    for _ in range(iterations):
-        dist = _sq_dists(x, centres, xx)
-        lab = np.argmin(dist, axis=1)
-        counts = np.bincount(lab, minlength=k)
-        new = _group_sums(x, lab, k) / np.maximum(counts, 1)[:, None]
-        empty = np.flatnonzero(counts == 0)
-        if empty.size:
-            far = np.argsort(-dist[np.arange(len(x)), lab])[:empty.size]
-            new[empty] = x[far]
-        if np.allclose(new, centres, atol=1e-6):
-            centres = new
-            break
-        centres = new.astype(np.float32)
-    return centres
+    cv2.setRNGSeed(int(seed))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, int(iterations), 1e-6)
+    _, _, centres = cv2.kmeans(x, k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    return np.asarray(centres, np.float32)
 
 
 def vlad(x: np.ndarray, centres: np.ndarray, words: np.ndarray) -> np.ndarray:

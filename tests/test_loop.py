@@ -231,8 +231,34 @@ def test_vlad_of_identical_descriptor_sets_is_identical_and_unit_norm():
     d2 = ((x[:, None, :] - c[None]) ** 2).sum(-1)
     w = d2.argmin(1)
     v1, v2 = vlad(x, c, w), vlad(x[::-1].copy(), c, w[::-1].copy())
-    np.testing.assert_allclose(v1, v2, atol=1e-6)
+    np.testing.assert_allclose(v1, v2, atol=1e-5)    # float32 sums in another order: ~1e-6 apart
     assert abs(np.linalg.norm(v1) - 1.0) < 1e-6
+
+
+def test_the_vocabulary_is_the_same_at_every_thread_count_and_run():
+    """k-means is OpenCV's, seeded: the same descriptors give the same centres with 1, 2 or 4
+    OpenCV threads, and again on a second run; another seed gives another vocabulary."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.normal(m, 1.0, (700, 64)) for m in rng.normal(0, 4, (12, 64))]).astype(np.float32)
+    before = cv2.getNumThreads()
+    try:
+        runs = []
+        for n in (1, 2, 4, 2):
+            cv2.setNumThreads(n)
+            runs.append(kmeans(x, 32, 12, seed=5))
+    finally:
+        cv2.setNumThreads(before)
+    assert runs[0].shape == (32, 64) and runs[0].dtype == np.float32
+    for c in runs[1:]:
+        assert np.array_equal(c, runs[0])
+    assert not np.array_equal(kmeans(x, 32, 12, seed=6), runs[0])
+    # twelve well separated blobs, twelve words: each word is one blob's mean
+    c = kmeans(x, 12, 50, seed=5)
+    blob_means = x.reshape(12, 700, 64).mean(1)
+    d = np.linalg.norm(c[:, None] - blob_means[None], axis=2)
+    assert sorted(d.argmin(1)) == list(range(12)) and d.min(1).max() < 0.1
 
 
 # ------------------------------------------------------------------------------ consistency
