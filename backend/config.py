@@ -37,7 +37,7 @@ class BackendConfig(BaseModel):
     # loop kernel reject a true loop after a long drift.
     pose_graph_sigma_rot_deg: float = Field(0.5, gt=0)
     pose_graph_sigma_trans_m: float = Field(0.05, gt=0)
-    loop_sigma_rot_deg: float = Field(0.5, gt=0)          # default loop noise when add_loop gets none
+    loop_sigma_rot_deg: float = Field(0.5, gt=0)          # noise of a verified loop's relative pose
     loop_sigma_trans_m: float = Field(0.05, gt=0)
     loop_kernel: Literal["cauchy", "huber"] = "cauchy"
     loop_kernel_k: float = Field(3.0, gt=0)               # in sigmas (measured: 1 rejects true loops after strong drift)

@@ -7,7 +7,6 @@ name: ablation_blur
 mode: stereo
 dataset:
   max_frames: 200
-  lidar_topic: null
 loop:
   enabled: false
 mapping:

@@ -33,7 +33,6 @@ dataset:
   left_topic: /dalsa_rgb/left/image_raw
   right_topic: /dalsa_rgb/right/image_raw
   gt_topic: /gt_poses
-  lidar_topic: /velodyne_points
   pair_tolerance_s: 0.005
 eval:
   rpe_segment_m: auto        # leaderboard: 100 m segments, 20 m below 300 m path length

@@ -6,6 +6,5 @@ dataset:
   left_topic: /dalsa_rgb/left/image_raw
   right_topic: /dalsa_rgb/right/image_raw
   gt_topic: /gt_poses
-  lidar_topic: null
 eval:
   rpe_segment_m: auto

@@ -136,7 +136,6 @@ class DatasetConfig(_Strict):
     left_topic: str = "/dalsa_rgb/left/image_raw"
     right_topic: str = "/dalsa_rgb/right/image_raw"
     gt_topic: str | None = "/gt_poses"
-    lidar_topic: str | None = "/velodyne_points"
     pair_tolerance_s: float = 0.005
     start: int = 0
     end: int | None = None

@@ -333,7 +333,7 @@ def build_stages(cfg: Config, fe, camera, tracking: bool = True) -> Stages:
             from loop.closer import LoopCloser
 
             st.ba_only = Backend(cfg.backend, camera)
-            st.loop_closing = LoopCloser(cfg.loop, fe, camera, cfg.odometry)
+            st.loop_closing = LoopCloser(cfg.loop, fe, camera)
     if stereo_mode and cfg.mapping.enabled:
         from mapping.stage import MapFusion
 
@@ -380,7 +380,7 @@ def _close_loops(st: Stages, kf: Keyframe, state: RunState) -> None:
     constraints = lc.process(kf, be.keyframe_pose(kf.id))
     state.time("loop_total_ms", (time.perf_counter() - t0) * 1e3)
     for c in constraints:
-        be.add_loop(c.i, c.j, c.T_i_j, lc.noise_sigmas())
+        be.add_loop(c.i, c.j, c.T_i_j)          # with the back end's loop noise (backend.loop_sigma_*)
         state.loops.append({"i": c.i, "j": c.j, "n_inliers": c.n_inliers, "inlier_ratio": c.inlier_ratio,
                             "reproj_error_px": c.reproj_error_px, "T_i_j": c.T_i_j.tolist()})
     if constraints:

@@ -17,8 +17,7 @@ import time
 import cv2
 import numpy as np
 
-from frontend.config import DegradationConfig, OdometryConfig
-from frontend.degrade import apply_degradation
+from frontend.config import OdometryConfig
 from frontend.geometry import inv_T, make_T
 from frontend.stereo import empty_stereo
 from frontend.tracker import FrameSkipper, thumbnail
@@ -57,13 +56,11 @@ class MonoTracker(FrameSkipper):
     """Scale-free monocular odometry on the left images; same FrameResult packets as Tracker
     (every `frame_interval`-th frame is processed, the others give None)."""
 
-    def __init__(self, features_frontend, K: np.ndarray, odo_cfg: OdometryConfig,
-                 degradation: DegradationConfig | None = None, T_w_c0: np.ndarray | None = None) -> None:
+    def __init__(self, features_frontend, K: np.ndarray, odo_cfg: OdometryConfig, T_w_c0: np.ndarray | None = None) -> None:
         super().__init__(odo_cfg.frame_interval)
         self.fe = features_frontend
         self.K = np.asarray(K, float)
         self.cfg = odo_cfg
-        self.degradation = degradation
         self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
         self._prev: Keyframe | None = None
         self._step: np.ndarray | None = None      # last T_prev_cur (unit translation)
@@ -75,7 +72,6 @@ class MonoTracker(FrameSkipper):
             return None
         timings: dict[str, float] = {}
         t_all = time.perf_counter()
-        frame = apply_degradation(frame, self.degradation)
         t0 = time.perf_counter()
         feats = self.fe.extract(frame.left)
         timings["extract"] = (time.perf_counter() - t0) * 1e3

@@ -45,8 +45,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from frontend.anchored import disparity_planes, plane_affines, track_warped
-from frontend.config import DegradationConfig, OdometryConfig, StereoConfig
-from frontend.degrade import apply_degradation
+from frontend.config import OdometryConfig, StereoConfig
 from frontend.geometry import back_project, fundamental_from_pose, inv_T, make_T, rotation_angle_deg
 from frontend.pnp import reprojection_errors, solve_pnp
 from frontend.stereo import StereoMatcher, grey_image as _grey
@@ -213,14 +212,13 @@ class Tracker(FrameSkipper):
     every processed frame and None for frames skipped by the `frame_interval` stride."""
 
     def __init__(self, features_frontend, camera: StereoCamera, stereo_cfg: StereoConfig, odo_cfg: OdometryConfig,
-                 degradation: DegradationConfig | None = None, T_w_c0: np.ndarray | None = None) -> None:
+                 T_w_c0: np.ndarray | None = None) -> None:
         super().__init__(odo_cfg.frame_interval)
         self.fe = features_frontend
         self.camera = camera
         self.K = camera.K
         self.stereo_cfg = stereo_cfg
         self.cfg = odo_cfg
-        self.degradation = degradation
         self.stereo = StereoMatcher(stereo_cfg, camera)
         self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
         self._kf: Keyframe | None = None
@@ -247,7 +245,6 @@ class Tracker(FrameSkipper):
             return None
         timings: dict[str, float] = {}
         t_all = time.perf_counter()
-        frame = apply_degradation(frame, self.degradation)
         res = None
         use_flow = self._flow is not None and self.cfg.between_keyframes == "flow" and self.cfg.mode == "keyframe"
         if use_flow:

@@ -1,9 +1,9 @@
 """LoopClosing: keyframes in, verified and confirmed loop constraints out.
 
-    lc = LoopCloser(cfg.loop, frontend, camera, cfg.odometry)
+    lc = LoopCloser(cfg.loop, frontend, camera)
     for kf in keyframes:
         for c in lc.process(kf, T_w_c_estimate, pose_sigma_m):
-            backend.add_loop(c.i, c.j, c.T_i_j, lc.noise_sigmas())
+            backend.add_loop(c.i, c.j, c.T_i_j)     # the back end's loop noise (backend.loop_sigma_*)
 
 Each keyframe is stored in the place database, earlier keyframes outside the recent window are
 ranked (loop.database), the best candidates are verified with the matcher, PnP and the stereo
@@ -41,14 +41,13 @@ class _Loop:
 class LoopCloser:
     """Place recognition + verification + consistency over a stream of keyframes.
 
-    `matcher`: the feature front end (only `.match` and `.descriptor_kind` are used). `odo_cfg` is
-    accepted for symmetry with the tracker; the verification's PnP settings are in LoopConfig."""
+    `matcher`: the feature front end (only `.match` and `.descriptor_kind` are used); the
+    verification's PnP settings are in LoopConfig."""
 
-    def __init__(self, cfg: LoopConfig, matcher, camera: StereoCamera, odo_cfg=None):
+    def __init__(self, cfg: LoopConfig, matcher, camera: StereoCamera):
         self.cfg = cfg
         self.matcher = matcher
         self.camera = camera
-        self.odo_cfg = odo_cfg
         self.db = KeyframeDatabase(cfg, getattr(matcher, "descriptor_kind", "float"))
         self.accepted: list[_Loop] = []
         self.pending: list[_Loop] = []
@@ -60,12 +59,6 @@ class LoopCloser:
         self._candidate_log: list[dict] = []
 
     # ------------------------------------------------------------------ helpers
-    def noise_sigmas(self) -> np.ndarray:
-        """Loop-factor sigmas in GTSAM Pose3 tangent order: rotation (rad) x3, translation (m) x3."""
-        r = np.deg2rad(self.cfg.sigma_rot_deg)
-        t = self.cfg.sigma_trans_m
-        return np.array([r, r, r, t, t, t])
-
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:
         """Replace the stored pose estimates used by the pose prior (e.g. after global optimisation):
         {kf id: T_w_c}. Consistency checks use the front-end poses and are not affected."""

@@ -59,7 +59,4 @@ class LoopConfig(BaseModel):
     consistency_window_kf: int = Field(10, ge=1)  # loops this close in i and j may confirm each other
     pending_max_age_kf: int = Field(6, ge=1)    # unconfirmed verified loops are dropped after this many kfs
     max_loops_per_query: int = Field(1, ge=1)
-    # --- loop factor: measurement noise of a verified loop (the robust kernel is the back end's,
-    # backend.loop_kernel_k) ----------------------------------------------------------------------
-    sigma_rot_deg: float = Field(0.5, gt=0)
-    sigma_trans_m: float = Field(0.05, gt=0)
+    # the loop factor's noise and robust kernel are the back end's (backend.loop_sigma_*, loop_kernel_*)

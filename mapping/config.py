@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class MappingConfig(BaseModel):
@@ -36,8 +36,7 @@ class MappingConfig(BaseModel):
     normals_radius_m: float = Field(0.15, gt=0)
     normals_max_nn: int = Field(30, ge=3)
     fusion_chunk_points: int = Field(2_000_000, ge=1000)  # points voxelised at once during fusion (memory bound)
-    # --- LiDAR map (monocular mode; mapping.lidar) --------------------------------------------
-    T_cam_lidar: list[list[float]] | None = None     # LiDAR frame in the left camera frame
+    # --- LiDAR scans (mapping.lidar.lidar_cloud, for a monocular map; no run reads a scan yet) ---
     lidar_min_range_m: float = Field(1.0, ge=0)
     lidar_max_range_m: float = Field(30.0, gt=0)
     # --- outputs ------------------------------------------------------------------------------
@@ -45,10 +44,3 @@ class MappingConfig(BaseModel):
     # slam.bag as ROS1, or a ROS 2 bag folder slam_bag/ (sqlite3 .db3 or .mcap storage); forestslam.reporting.slambag
     bag_format: Literal["ros1", "ros2-sqlite3", "mcap"] = "ros1"
     bag_path_snapshots: int = Field(1, ge=1)         # Path messages per trajectory in slam.bag (growing)
-
-    @field_validator("T_cam_lidar")
-    @classmethod
-    def _check_4x4(cls, v: list[list[float]] | None) -> list[list[float]] | None:
-        if v is not None and (len(v) != 4 or any(len(r) != 4 for r in v)):
-            raise ValueError("must be a 4x4 matrix (4 rows of 4 numbers)")
-        return v

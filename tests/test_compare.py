@@ -102,7 +102,9 @@ def test_a_run_folder_of_an_older_version_still_compares(files, capsys):
     run.mkdir()
     gt = Trajectory.read_tum(files / "gt.tum")
     Trajectory(gt.stamps, gt.poses, "body").write_tum(run / "trajectory_odometry.tum")
-    (run / "config.yaml").write_text("name: synthetic\nseed: 0\nbackend:\n  solver: lm\ncalibration: null\n")
+    (run / "config.yaml").write_text("name: synthetic\nseed: 0\nbackend:\n  solver: lm\ncalibration: null\n"
+                                     "dataset:\n  lidar_topic: /velodyne_points\nloop:\n  sigma_rot_deg: 0.5\n"
+                                     "mapping:\n  T_cam_lidar: null\n")
     assert main(["compare", "--gt", str(files / "gt.tum"), "--run", str(run)]) == 0
     assert float(_row(capsys.readouterr().out, "forestslam-odometry")[3]) == 0.0
 

@@ -335,7 +335,7 @@ def test_revisit_closes_the_loop_of_a_drifted_chain(forest):
     assert ev["revisit_events"] == 1 and ev["revisit_events_found"] == 1
 
     for c in accepted:
-        be.add_loop(c.i, c.j, c.T_i_j, lc.noise_sigmas())
+        be.add_loop(c.i, c.j, c.T_i_j)
     be.optimize_global()
     opt = be.keyframe_poses()
     err_before = {i: pose_error(F.gt(i), odo[i])[0] for i in chain}
