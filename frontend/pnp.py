@@ -59,7 +59,7 @@ def pose_information(T_cur_ref: np.ndarray, points_ref: np.ndarray, uv: np.ndarr
         return np.zeros((6, 6)), float("nan")
     fx, fy = K[0, 0], K[1, 1]
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    res = np.stack([fx * x / z + K[0, 2], fy * y / z + K[1, 2]], 1) - uv
+    res = project(K, p) - uv
     sigma = max(float(np.sqrt(np.mean(np.sum(res ** 2, 1)) / 2.0)), min_sigma_px)
     A = np.zeros((len(p), 2, 3))                          # d pixel / d point (camera frame)
     A[:, 0, 0], A[:, 0, 2] = fx / z, -fx * x / z ** 2
