@@ -6,6 +6,8 @@ dataset:
   left_topic: /dalsa_rgb/left/image_raw
   right_topic: /dalsa_rgb/right/image_raw
   gt_topic: /gt_poses
-  lidar_topic: null
+  lidar_topic: /velodyne_points    # written by `synth --lidar`; used by mapping.source lidar|both and mono runs
+mapping:
+  lidar_max_range_m: 14.0           # the ground-truth scan reaches 15 m from the path
 eval:
   rpe_segment_m: auto

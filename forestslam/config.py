@@ -105,8 +105,14 @@ class CalibrationConfig(_Strict):
     T_left_right: list[list[float]]            # right camera in the left camera frame
     T_body_cam: list[list[float]] = Field(default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
     body_name: str = "body"
+    T_cam_lidar: list[list[float]] | None = None   # the LiDAR frame in the left camera frame (LiDAR maps)
 
     _v1 = field_validator("T_left_right", "T_body_cam")(check_rigid)
+
+    @field_validator("T_cam_lidar")
+    @classmethod
+    def _rigid_or_none(cls, v: list[list[float]] | None) -> list[list[float]] | None:
+        return None if v is None else check_rigid(v)
 
     @field_validator("T_left_right")
     @classmethod

@@ -105,22 +105,18 @@ def alignment_transform(est: Trajectory, gt: Trajectory) -> np.ndarray:
     return T
 
 
-def write_maps(cfg: Config, map_fusion, kf_poses_by_name: dict[str, dict[int, np.ndarray]], best: str, out: Path,
-               bag: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, camera) -> dict[str, Any]:
-    """Fuse the keyframe clouds with the best and the odometry-only poses; write PLYs, slam.bag,
-    the top-down picture, and compare with the ground-truth scan when there is one.
-
-    Keyframe clouds are in their rectified left camera frame and keyframe poses map that frame into
-    the run's world (the first rectified left camera), the same world as the trajectories."""
+def write_maps(cfg: Config, maps: dict[str, Any], kf_poses_by_name: dict[str, dict[int, np.ndarray]], best: str,
+               out: Path, bag: Path, cam_traj: dict[str, Trajectory], gt: Trajectory | None, camera, *,
+               max_range: float) -> dict[str, Any]:
+    """Write the maps of the best and the odometry-only trajectories (`maps` by trajectory name,
+    in the run's world: the first rectified left camera, the world of the trajectories) as PLYs,
+    slam.bag and the top-down picture, and compare them with the ground-truth scan when there is
+    one, over what the keyframe cameras could see within `max_range` m."""
     from mapping.fusion import write_ply
 
     result: dict[str, Any] = {}
-    maps = {}
-    names = [(best, "map.ply")] + ([("odometry", "map_odometry.ply")] if best != "odometry" else [])
-    for name, fname in names:
-        pcd = map_fusion.fuse(kf_poses_by_name[name])
-        write_ply(out / fname, pcd)
-        maps[name] = pcd
+    for name, pcd in maps.items():
+        write_ply(out / ("map.ply" if name == best else f"map_{name}.ply"), pcd)
         result[f"{name}_points"] = len(pcd.points)
     best_pcd = maps[best]
     best_pts = np.asarray(best_pcd.points)
@@ -142,7 +138,8 @@ def write_maps(cfg: Config, map_fusion, kf_poses_by_name: dict[str, dict[int, np
         log.exception("map picture failed")
     gt_map = find_gt_map(cfg, bag)
     if gt_map is not None and gt is not None:
-        result["eval"] = _evaluate_maps(cfg, maps, gt_map, cam_traj, kf_poses_by_name, camera, gt, out, best)
+        result["eval"] = _evaluate_maps(cfg, maps, gt_map, cam_traj, kf_poses_by_name, camera, gt, out, best,
+                                        max_range)
     elif gt_map is None:
         log.info("no ground-truth map for %s (set eval.gt_map): map not evaluated", bag)
     return result
@@ -152,12 +149,11 @@ MAX_VISIBILITY_POSES = 60
 
 
 def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, camera, gt: Trajectory,
-                   out: Path, best: str) -> dict[str, Any]:
+                   out: Path, best: str, max_range: float) -> dict[str, Any]:
     """Compare maps with the ground-truth scan. Each map lives in its estimate's world; the
     transform into the scan's world is the SE(3) alignment of that trajectory to the ground truth
     (then `eval.T_gt_world` where the scan has a world of its own, as BotanicGarden's T_1008_01_<seq>).
     Completeness counts the scan points the keyframe cameras could see within the map's range."""
-    from mapping.cloud import effective_max_depth
     from mapping.evaluate import evaluate_map, error_image
 
     from mapping.fusion import read_ply
@@ -175,7 +171,7 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
             ids = [ids[k] for k in np.linspace(0, len(ids) - 1, MAX_VISIBILITY_POSES).round().astype(int)]
         m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est,
                          observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
-                         max_range=effective_max_depth(camera, cfg.mapping))
+                         max_range=max_range)
         res[name] = m.to_dict()
         if name == best:
             try:

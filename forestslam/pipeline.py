@@ -154,6 +154,7 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     if seq.calibration is None:
         raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
                         f"or put {bag.stem}.calib.yaml beside the bag")
+    lidar_request(cfg, seq)     # a LiDAR map asked for without its topic or extrinsic fails here
     fe = _make_frontend(cfg)
     if atomic:
         check_output_folder(out, overwrite)
@@ -233,12 +234,35 @@ class Stages:
     local_mapping: Any = None               # backend.Backend: local BA, sees the loops
     ba_only: Any = None                     # backend.Backend for the BA-only comparison: never sees a loop
     loop_closing: Any = None                # loop.LoopCloser
-    map_fusion: Any = None                  # mapping.MapFusion
+    map_fusion: Any = None                  # mapping.MapFusion: stereo keyframe clouds
+    lidar_map: Any = None                   # mapping.lidar.LidarMapper: LiDAR sweeps, de-skewed at the end
     map_skipped: str | None = None          # why this run has no map
 
 
-def build_stages(cfg: Config, fe, camera) -> Stages:
-    """The stages the config asks for (stereo: all of them; mono: tracking alone)."""
+def lidar_request(cfg: Config, seq) -> tuple[np.ndarray | None, str | None]:
+    """(T_cam_lidar, None) when this run builds a LiDAR map, else (None, why not, or None when no
+    LiDAR map was wanted). A LiDAR map is wanted by `mapping.source: lidar | both`, and by a
+    monocular run (which has no stereo depth); when the config asks for it and the topic or the
+    extrinsic is missing that is a UserError naming the topic or the key."""
+    m = cfg.mapping
+    wanted = m.source in ("lidar", "both")
+    if not m.enabled or (cfg.mode == "stereo" and not wanted):
+        return None, None
+    problem = seq.lidar_topic_problem()
+    T = m.T_cam_lidar if m.T_cam_lidar is not None else getattr(seq.calibration, "T_cam_lidar", None)
+    if problem is None and T is None:
+        problem = (f"{seq.path}: no LiDAR extrinsic: set mapping.T_cam_lidar (the LiDAR frame in the left camera "
+                   f"frame, a 4x4 matrix) or T_cam_lidar in the calibration file")
+    if problem is None:
+        return np.asarray(T, float), None
+    if wanted:
+        raise UserError(f"mapping.source {m.source}: {problem}")
+    return None, f"monocular mode has no stereo depth and no LiDAR map ({problem}): no map.ply for this run"
+
+
+def build_stages(cfg: Config, fe, camera, lidar: tuple[np.ndarray | None, str | None] = (None, None)) -> Stages:
+    """The stages the config asks for (stereo: all of them; mono: tracking alone, and the LiDAR
+    map when there is one). `lidar`: what `lidar_request` said."""
     stereo_mode = cfg.mode == "stereo"
     if stereo_mode:
         from frontend.tracker import Tracker
@@ -257,13 +281,17 @@ def build_stages(cfg: Config, fe, camera) -> Stages:
 
             st.ba_only = Backend(cfg.backend, camera)
             st.loop_closing = LoopCloser(cfg.loop, fe, camera, cfg.odometry)
-    if stereo_mode and cfg.mapping.enabled:
+    if stereo_mode and cfg.mapping.enabled and cfg.mapping.source in ("stereo", "both"):
         from mapping.stage import MapFusion
 
         st.map_fusion = MapFusion(cfg.mapping, cfg.stereo, camera)
-    if cfg.mapping.enabled and not stereo_mode:
-        st.map_skipped = ("monocular mode has no stereo depth, and building the map from a LiDAR topic "
-                          "is not implemented yet: no map.ply for this run")
+    T_cam_lidar, why_not = lidar
+    if T_cam_lidar is not None:
+        from mapping.lidar import LidarMapper
+
+        st.lidar_map = LidarMapper(cfg.mapping, T_cam_lidar)
+    elif why_not:
+        st.map_skipped = why_not
         log.warning(st.map_skipped)
     return st
 
@@ -405,6 +433,83 @@ def _evaluate_trajectories(cfg: Config, gt: Trajectory, cam_traj: dict[str, Traj
                                                               st.loop_closing, cfg)
 
 
+@dataclass
+class FusedMaps:
+    """The maps of a run by trajectory name (best first), the trajectories and keyframe poses they
+    were built on (a monocular trajectory given metric steps for the LiDAR map), what went in."""
+
+    maps: dict[str, Any]
+    trajectories: dict[str, Trajectory]
+    keyframe_poses: dict[str, dict[int, np.ndarray]]
+    info: dict[str, Any]
+
+
+def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[str, dict[int, np.ndarray]],
+               cam_traj: dict[str, Trajectory]) -> FusedMaps:
+    """The maps of the best and the odometry-only trajectories: the stereo keyframe clouds with
+    each trajectory's keyframe poses, and/or every LiDAR sweep de-skewed with that trajectory
+    (one pass over the bag for both)."""
+    from mapping.fusion import finish_map
+
+    names = [best] + (["odometry"] if best != "odometry" else [])
+    fused = FusedMaps({}, {n: cam_traj[n] for n in names}, {n: kf_poses_by_name[n] for n in names},
+                      {"source": "lidar" if st.map_fusion is None else
+                       ("both" if st.lidar_map is not None else "stereo")})
+    accs: dict[str, Any] = {}
+    if st.map_fusion is not None:
+        accs = {name: st.map_fusion.builder.accumulate(kf_poses_by_name[name]) for name in names}
+    if st.lidar_map is not None:
+        if cfg.mode == "mono":
+            _metric_mono(cfg, st, seq, fused)
+        trajs = {n: (t.stamps, t.poses) for n, t in fused.trajectories.items()}
+        accs = st.lidar_map.accumulate(_lidar_scans(seq, "LiDAR map"), trajs, accs)
+        ls = st.lidar_map.stats
+        fused.info["lidar"] = {"topic": cfg.dataset.lidar_topic, "sweeps": ls.scans, "points": ls.points_in,
+                               "sweeps_without_point_times": ls.scans_without_times, "points_used": ls.points_used}
+        if ls.scans == 0:
+            log.warning("LiDAR map: no sweeps on %s over the frames of this run", cfg.dataset.lidar_topic)
+    for name in names:
+        kf = fused.keyframe_poses[name]
+        centres = np.stack([T[:3, 3] for T in kf.values()]) if kf else None
+        fused.maps[name] = finish_map(accs[name], cfg.mapping, centres)
+    return fused
+
+
+def _lidar_scans(seq, what: str):
+    """The sequence's LiDAR sweeps as `mapping.lidar.LidarScan`s, with a progress bar."""
+    from mapping.lidar import scan_from_msg
+
+    for m in tqdm(seq.lidar_messages(), desc=what, unit="sweep", disable=None, leave=False):
+        yield scan_from_msg(m)
+
+
+def _metric_mono(cfg: Config, st: Stages, seq, fused: FusedMaps) -> None:
+    """A monocular trajectory has no metric scale: give its steps the lengths that registering the
+    LiDAR sweeps measures (mapping.lidar.scale_from_lidar), for the map and its comparison (the
+    written trajectory stays as tracked); keyframe poses for the observed region follow."""
+    from mapping.lidar import scale_from_lidar
+
+    T_left_rect = seq.calibration.T_left_rectleft
+    fused.info["lidar_scale"] = {}
+    for name, traj in list(fused.trajectories.items()):
+        sc = scale_from_lidar(_lidar_scans(seq, "LiDAR scale"), traj.stamps, traj.poses, st.lidar_map.T_cam_lidar,
+                              cfg.mapping)
+        fused.trajectories[name] = Trajectory(traj.stamps, sc.poses, traj.frame, list(traj.comment))
+        fused.keyframe_poses[name] = {i: T @ T_left_rect for i, T in enumerate(sc.poses)}
+        fused.info["lidar_scale"][name] = {"sweep_pairs": sc.pairs, "pairs_used": sc.pairs_used,
+                                           "median_m_per_unit": sc.scale_median}
+
+
+def _map_range(cfg: Config, st: Stages, camera) -> float:
+    """How far from the cameras the map reaches (the observed region of the map comparison)."""
+    from mapping.cloud import effective_max_depth
+
+    r = [effective_max_depth(camera, cfg.mapping)] if st.map_fusion is not None else []
+    if st.lidar_map is not None:
+        r.append(cfg.mapping.lidar_max_range_m)
+    return max(r)
+
+
 def _timing_metrics(state: RunState, t_start: float) -> dict[str, Any]:
     timings: dict[str, Any] = {k: summary(v) for k, v in state.timings.items()}
     ba_ms = state.timings.get("local_ba_total_ms", [])
@@ -425,7 +530,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None)
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
              camera.height, cfg.features.name, cfg.mode)
     _log_stamp_gaps(seq, cfg)
-    st = build_stages(cfg, fe, camera)
+    st = build_stages(cfg, fe, camera, lidar_request(cfg, seq))
     recorder = None
     if rerun is not None:
         from forestslam.reporting.rerun import RerunRecorder
@@ -444,10 +549,13 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None)
     gt = seq.ground_truth
     if gt is not None:
         _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
-    if st.map_fusion is not None:
+    if st.map_fusion is not None or st.lidar_map is not None:
         t0 = time.perf_counter()
-        metrics["map"] = outputs.write_maps(cfg, st.map_fusion, kf_poses_by_name, best, out, bag, cam_traj, gt,
-                                            camera)
+        fused = _fuse_maps(cfg, st, seq, best, kf_poses_by_name, cam_traj)
+        metrics["map"] = outputs.write_maps(cfg, fused.maps, {**kf_poses_by_name, **fused.keyframe_poses}, best,
+                                            out, bag, {**cam_traj, **fused.trajectories}, gt, camera,
+                                            max_range=_map_range(cfg, st, camera))
+        metrics["map"].update(fused.info)
         state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
     if st.map_skipped:
         metrics["map"] = {"skipped": st.map_skipped}

@@ -91,6 +91,30 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray
     return make_T(R, t)
 
 
+def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses T_w_x (M,4,4) at times `t` (M,) from a trajectory (`stamps` (N,) increasing, `poses`
+    (N,4,4)), linear in translation and SLERP in rotation between the two neighbouring poses, as
+    `interpolate_pose`, for many times at once. Returns (poses, (M,) bool mask of the times inside
+    [stamps[0], stamps[-1]]); poses outside are the nearest end pose."""
+    stamps = np.asarray(stamps, dtype=float).reshape(-1)
+    poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
+    t = np.asarray(t, dtype=float).reshape(-1)
+    inside = (t >= stamps[0]) & (t <= stamps[-1]) if len(stamps) else np.zeros(len(t), bool)
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    if len(stamps) == 1:
+        out[:] = poses[0]
+    if len(stamps) < 2 or len(t) == 0:
+        return out, inside
+    k = np.clip(np.searchsorted(stamps, t, side="right"), 1, len(stamps) - 1)
+    t0, t1 = stamps[k - 1], stamps[k]
+    a = np.clip(np.where(t1 > t0, (t - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0), 0.0, 1.0)
+    r0 = Rotation.from_matrix(poses[k - 1, :3, :3])
+    rel = (r0.inv() * Rotation.from_matrix(poses[k, :3, :3])).as_rotvec()
+    out[:, :3, :3] = (r0 * Rotation.from_rotvec(rel * a[:, None])).as_matrix()
+    out[:, :3, 3] = (1.0 - a)[:, None] * poses[k - 1, :3, 3] + a[:, None] * poses[k, :3, 3]
+    return out, inside
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     x, y, z = np.asarray(v, dtype=float).reshape(3)
     return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])

@@ -11,6 +11,9 @@ class MappingConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     enabled: bool = True
+    # what the map is built from: stereo keyframe clouds, LiDAR sweeps (dataset.lidar_topic,
+    # de-skewed with the trajectory), or both in one map; monocular runs use the LiDAR when there is one
+    source: Literal["stereo", "lidar", "both"] = "stereo"
     # --- per-keyframe dense cloud (mapping.cloud.keyframe_cloud) -----------------------------
     pixel_stride: int = Field(2, ge=1)               # use every n-th pixel in u and v
     min_disparity_px: float = Field(1.0, gt=0)       # below: too far / unreliable
@@ -36,10 +39,11 @@ class MappingConfig(BaseModel):
     normals_radius_m: float = Field(0.15, gt=0)
     normals_max_nn: int = Field(30, ge=3)
     fusion_chunk_points: int = Field(2_000_000, ge=1000)  # points voxelised at once during fusion (memory bound)
-    # --- LiDAR map (monocular mode; mapping.lidar) --------------------------------------------
-    T_cam_lidar: list[list[float]] | None = None     # LiDAR frame in the left camera frame
-    lidar_min_range_m: float = Field(1.0, ge=0)
-    lidar_max_range_m: float = Field(30.0, gt=0)
+    # --- LiDAR map (mapping.lidar) ------------------------------------------------------------
+    # the LiDAR frame in the (raw) left camera frame; None: the calibration's T_cam_lidar
+    T_cam_lidar: list[list[float]] | None = None
+    lidar_min_range_m: float = Field(1.0, ge=0)      # nearer returns are the robot itself
+    lidar_max_range_m: float = Field(30.0, gt=0)     # a VLP16's rings are 1 m apart there
     # --- outputs ------------------------------------------------------------------------------
     write_bag: bool = True
     # slam.bag as ROS1, or a ROS 2 bag folder slam_bag/ (sqlite3 .db3 or .mcap storage); mapping.rosout

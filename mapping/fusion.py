@@ -100,18 +100,23 @@ class MapBuilder:
         in chunks of at most `cfg.fusion_chunk_points` (exact per-voxel means, the same map as one
         pass), so peak memory follows the map size rather than the sum of all keyframe clouds.
         """
+        acc = self.accumulate(poses)
+        ids = [k for k in self.keyframe_ids if k in poses]
+        centres = np.stack([np.asarray(poses[k], float)[:3, 3] for k in ids]) if ids else None
+        return finish_map(acc, self.cfg, centres, self.stats)
+
+    def accumulate(self, poses: dict[int, np.ndarray], acc: VoxelAccumulator | None = None) -> VoxelAccumulator:
+        """Every stored keyframe cloud with a pose, moved into the world and added to `acc` (a new
+        accumulator at `cfg.voxel_size` when None); sets `stats` (keyframes used and skipped)."""
         cfg = self.cfg
         ids = [k for k in sorted(self._clouds) if k in poses]
         skipped = len(self._clouds) - len(ids)
         if skipped:
             log.warning("map fusion: %d of %d keyframe clouds have no pose and are left out",
                         skipped, len(self._clouds))
-        stats = FusionStats(n_keyframes=len(ids), n_skipped=skipped)
-
-        acc = VoxelAccumulator(cfg.voxel_size)
-        buf: list[np.ndarray] = []
-        buf_c: list[np.ndarray] = []
-        n_buf = 0
+        self.stats = FusionStats(n_keyframes=len(ids), n_skipped=skipped)
+        acc = VoxelAccumulator(cfg.voxel_size) if acc is None else acc
+        chunks = ChunkedAdd(acc, cfg.fusion_chunk_points)
         for k in ids:
             pts, col = self._clouds[k]
             if not len(pts):
@@ -119,33 +124,53 @@ class MapBuilder:
             T = np.asarray(poses[k], dtype=float)
             if T.shape != (4, 4) or not np.isfinite(T).all():
                 raise ValueError(f"pose of keyframe {k} must be a finite 4x4 matrix, got shape {T.shape}")
-            buf.append(transform_points(T, pts))
-            buf_c.append(col)
-            n_buf += len(pts)
-            if n_buf >= cfg.fusion_chunk_points:
-                acc.add(np.concatenate(buf), np.concatenate(buf_c))
-                buf, buf_c, n_buf = [], [], 0
-        if n_buf:
-            acc.add(np.concatenate(buf), np.concatenate(buf_c))
-        del buf, buf_c
-        stats.n_input_points = acc.n_points
-        pts_w, col_w, _ = acc.result()
-        del acc
-        stats.n_voxel_points = len(pts_w)
-        keep = inlier_indices(pts_w, cfg)        # on positions only: colours join afterwards (memory)
-        if keep is not None:
-            pts_w, col_w = pts_w[keep], col_w[keep]
-        pcd = to_o3d(pts_w, col_w)
-        del pts_w, col_w
-        if cfg.estimate_normals and len(pcd.points) >= 3:
-            centres = np.stack([np.asarray(poses[k], float)[:3, 3] for k in ids])
-            estimate_normals(pcd, cfg, centres)
-        stats.n_output_points = len(pcd.points)
-        self.stats = stats
-        log.info("map fusion: %d keyframes, %d points -> %d voxels (%.3f m) -> %d after outlier removal (%s)",
-                 stats.n_keyframes, stats.n_input_points, stats.n_voxel_points, cfg.voxel_size,
-                 stats.n_output_points, cfg.outlier_removal)
-        return pcd
+            chunks.add(transform_points(T, pts), col)
+        chunks.flush()
+        return acc
+
+
+class ChunkedAdd:
+    """Points into a VoxelAccumulator in chunks of at least `chunk_points` (fewer, larger merges)."""
+
+    def __init__(self, acc: VoxelAccumulator, chunk_points: int) -> None:
+        self.acc, self.chunk_points = acc, int(chunk_points)
+        self._pts: list[np.ndarray] = []
+        self._col: list[np.ndarray] = []
+        self._n = 0
+
+    def add(self, points: np.ndarray, colors: np.ndarray) -> None:
+        self._pts.append(points)
+        self._col.append(colors)
+        self._n += len(points)
+        if self._n >= self.chunk_points:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._n:
+            self.acc.add(np.concatenate(self._pts), np.concatenate(self._col))
+        self._pts, self._col, self._n = [], [], 0
+
+
+def finish_map(acc: VoxelAccumulator, cfg: MappingConfig, camera_positions: np.ndarray | None = None,
+               stats: FusionStats | None = None) -> o3d.geometry.PointCloud:
+    """The voxel means of `acc` as a map: outliers removed (`cfg.outlier_removal`), normals when
+    `cfg.estimate_normals` (facing the nearest of `camera_positions`); counts into `stats`."""
+    stats = stats if stats is not None else FusionStats()
+    stats.n_input_points = acc.n_points
+    pts_w, col_w, _ = acc.result()
+    stats.n_voxel_points = len(pts_w)
+    keep = inlier_indices(pts_w, cfg)        # on positions only: colours join afterwards (memory)
+    if keep is not None:
+        pts_w, col_w = pts_w[keep], col_w[keep]
+    pcd = to_o3d(pts_w, col_w)
+    del pts_w, col_w
+    if cfg.estimate_normals and len(pcd.points) >= 3 and camera_positions is not None:
+        estimate_normals(pcd, cfg, camera_positions)
+    stats.n_output_points = len(pcd.points)
+    log.info("map fusion: %d keyframes, %d points -> %d voxels (%.3f m) -> %d after outlier removal (%s)",
+             stats.n_keyframes, stats.n_input_points, stats.n_voxel_points, cfg.voxel_size,
+             stats.n_output_points, cfg.outlier_removal)
+    return pcd
 
 
 def inlier_indices(points: np.ndarray, cfg: MappingConfig) -> np.ndarray | None:

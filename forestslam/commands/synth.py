@@ -28,7 +28,7 @@ def _synthesize_atomic(args: argparse.Namespace) -> dict:
     with output_folder(staging, overwrite=True, command="synth") as tmp:
         res = synthesize(tmp, args.name, args.frames, args.trajectory, args.seed, args.scale,
                          blur=args.blur, exposure_jitter=args.exposure_jitter, progress=not args.no_progress,
-                         workers=args.workers)
+                         workers=args.workers, lidar=args.lidar)
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -78,6 +78,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="per-frame auto-exposure gain in [1-G, 1+G], slightly different per camera (default 0)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes rendering frames (default: one per CPU core); the bytes do not depend on it")
+    p.add_argument("--lidar", action="store_true",
+                   help="also a VLP16-like LiDAR on /velodyne_points (16 rings, 10 Hz, 0.2 deg, 2.5 cm range "
+                        "noise, per-point times) and its T_cam_lidar in N.calib.yaml")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--overwrite", action="store_true", help="replace the files of an earlier sequence NAME in --out")
     p.set_defaults(func=cmd_synth)

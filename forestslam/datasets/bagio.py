@@ -55,6 +55,7 @@ WRITABLE_ENCODINGS: tuple[str, ...] = ("rgb8", "bgr8", "mono8", *_BAYER_CV)
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
+POINTCLOUD2_TYPE = "sensor_msgs/msg/PointCloud2"
 
 
 class BagError(UserError):
@@ -168,6 +169,33 @@ def pose_stamped_msg(stamp_s: float, T_w_x: np.ndarray, frame_id: str = "world",
     pose = Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
                 orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
     return PoseStamped(header=_header(stamp_s, frame_id, version, seq), pose=pose)
+
+
+#: numpy dtype -> sensor_msgs/PointField datatype
+_POINTFIELD_TYPES = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
+
+
+def pointcloud2_msg(stamp_s: float, fields: dict[str, np.ndarray], frame_id: str, *,
+                    version: BagVersion = "ros1", seq: int = 0):
+    """An unorganised (height 1) little-endian `sensor_msgs/PointCloud2` holding `fields` (name ->
+    (N,) array, packed in the given order without padding, each with its own numpy type), e.g.
+    the velodyne_pointcloud layout x y z intensity (float32), ring (uint16), time (float32)."""
+    names = list(fields)
+    arrays = [np.asarray(fields[k]).reshape(-1) for k in names]
+    n = len(arrays[0]) if arrays else 0
+    if any(len(a) != n for a in arrays):
+        raise ValueError(f"point cloud fields differ in length: {[len(a) for a in arrays]}")
+    dt = np.dtype([(k, "<" + a.dtype.str[1:]) for k, a in zip(names, arrays)])
+    rec = np.empty(n, dt)
+    for k, a in zip(names, arrays):
+        rec[k] = a
+    ts = typestore_for(version)
+    PF = ts.types["sensor_msgs/msg/PointField"]
+    pf = [PF(name=k, offset=int(dt.fields[k][1]), datatype=_POINTFIELD_TYPES[dt.fields[k][0].str[1:]], count=1)
+          for k in names]
+    return ts.types[POINTCLOUD2_TYPE](
+        header=_header(stamp_s, frame_id, version, seq), height=1, width=n, fields=pf, is_bigendian=False,
+        point_step=dt.itemsize, row_step=dt.itemsize * n, data=rec.view(np.uint8).reshape(-1), is_dense=True)
 
 
 def pose_from_msg(msg: Any) -> np.ndarray:

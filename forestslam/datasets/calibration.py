@@ -55,6 +55,7 @@ class StereoCalibration:
     T_left_right: np.ndarray
     T_body_cam: np.ndarray = field(default_factory=lambda: np.eye(4))
     body_name: str = "body"
+    T_cam_lidar: np.ndarray | None = None      # LiDAR frame in the (raw) left camera frame, when known
 
     def __post_init__(self) -> None:
         if (self.left.width, self.left.height) != (self.right.width, self.right.height):
@@ -68,16 +69,18 @@ class StereoCalibration:
     def from_config(c: CalibrationConfig) -> "StereoCalibration":
         return StereoCalibration(PinholeCamera.from_config(c.left), PinholeCamera.from_config(c.right),
                                  np.asarray(c.T_left_right, dtype=float), np.asarray(c.T_body_cam, dtype=float),
-                                 c.body_name)
+                                 c.body_name, None if c.T_cam_lidar is None else np.asarray(c.T_cam_lidar, float))
 
     def to_config(self) -> CalibrationConfig:
         return CalibrationConfig(left=self.left.to_config(), right=self.right.to_config(),
                                  T_left_right=self.T_left_right.tolist(), T_body_cam=self.T_body_cam.tolist(),
-                                 body_name=self.body_name)
+                                 body_name=self.body_name,
+                                 T_cam_lidar=None if self.T_cam_lidar is None else self.T_cam_lidar.tolist())
 
     def scaled(self, s: float) -> "StereoCalibration":
         return StereoCalibration(self.left.scaled(s), self.right.scaled(s), self.T_left_right.copy(),
-                                 self.T_body_cam.copy(), self.body_name)
+                                 self.T_body_cam.copy(), self.body_name,
+                                 None if self.T_cam_lidar is None else self.T_cam_lidar.copy())
 
     @property
     def image_size(self) -> tuple[int, int]:

@@ -27,6 +27,7 @@ import numpy as np
 from forestslam.datasets.bagio import (
     COMPRESSED_IMAGE_TYPE,
     IMAGE_TYPE,
+    POINTCLOUD2_TYPE,
     BagError,
     check_encoding,
     decode_image,
@@ -120,6 +121,14 @@ class Sequence(abc.ABC):
     @abc.abstractmethod
     def _iter_frames(self) -> Iterator[StereoFrame]:
         """Read, decode and yield the selected frames in order."""
+
+    def lidar_topic_problem(self) -> str | None:
+        """Why `lidar_messages` cannot give sweeps of `dataset.lidar_topic` (None: it can)."""
+        return f"{self.path}: an image folder has no LiDAR topic"
+
+    def lidar_messages(self) -> Iterator[Any]:
+        """The `sensor_msgs/PointCloud2` messages on `dataset.lidar_topic` over the selected frames."""
+        raise SequenceError(self.lidar_topic_problem() or f"{self.path}: no LiDAR messages")
 
     # --- shared set-up ----------------------------------------------------------------------
     def _init_common(self, path: Path, cfg: DatasetConfig, calibration: StereoCalibration | None) -> None:
@@ -751,6 +760,39 @@ class BagSequence(Sequence):
             query = (self._left_ns - origin).astype(np.float64) * 1e-9
             self.metadata["gt_messages"] = len(gt_t)
         self._set_ground_truth(gt, is_body=True, query=query)
+
+    # --- LiDAR -----------------------------------------------------------------------------------
+    def lidar_topic_problem(self) -> str | None:
+        topic = self.cfg.lidar_topic
+        if not topic:
+            return f"{self.path}: no LiDAR topic configured (dataset.lidar_topic is null)"
+        info = self.metadata.get("topics", {}).get(topic)
+        if info is None:
+            return (f"{self.path}: LiDAR topic {topic} is not in the bag (set dataset.lidar_topic); "
+                    f"the bag has: {', '.join(sorted(self.metadata.get('topics', {}))) or '(none)'}")
+        if info["type"] != POINTCLOUD2_TYPE:
+            return f"{self.path}: LiDAR topic {topic} holds {info['type']}, expected {POINTCLOUD2_TYPE}"
+        if not info["count"]:
+            return f"{self.path}: LiDAR topic {topic} has no messages"
+        return None
+
+    def lidar_messages(self) -> Iterator[Any]:
+        """Deserialised PointCloud2 messages on `dataset.lidar_topic`, in bag order, logged from one
+        second before the first selected frame to one second after the last."""
+        problem = self.lidar_topic_problem()
+        if problem:
+            raise SequenceError(problem)
+        start, stop = self._log_range
+        try:
+            with self._reader() as reader:
+                conns = [c for c in reader.connections if c.topic == self.cfg.lidar_topic]
+                for conn, _, raw in reader.messages(connections=conns, start=max(start - 10**9, 0),
+                                                    stop=stop + 10**9 + 1):
+                    yield reader.deserialize(raw, conn.msgtype)
+        except _own_errors():
+            raise
+        except Exception as e:  # noqa: BLE001 - whatever a damaged record makes rosbags raise
+            raise _damaged(self.path, e, f"read LiDAR topic {self.cfg.lidar_topic} of") from None
 
     # --- reading ---------------------------------------------------------------------------------
     def _iter_frames(self) -> Iterator[StereoFrame]:

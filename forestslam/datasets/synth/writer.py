@@ -4,7 +4,9 @@ Writes into `out_dir`: `<name>.bag` (ROS1: two `sensor_msgs/Image` RGB topics an
 body poses at twice the image rate, z-up world), `<name>.gt.tum` (body) and `<name>.gt_cam.tum`
 (left camera) at the image stamps, `<name>.calib.yaml` (the scaled BotanicGarden calibration),
 `<name>.gt_map.ply` (dense ground-truth scan) and `<name>.meta.json` (path length, revisits),
-the last one written last. Same arguments, same bytes.
+the last one written last. With `lidar`, the bag also holds VLP16-like sweeps on
+`/velodyne_points` (synth.lidar) and the calibration their extrinsic `T_cam_lidar`; without it the
+files are what they were before the LiDAR existed. Same arguments, same bytes.
 """
 
 from __future__ import annotations
@@ -82,12 +84,14 @@ def write_point_cloud_ply(path: str | os.PathLike, points: np.ndarray, colors_u8
 def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: str = "loop", seed: int = 0,
                scale: float = 0.5, blur: int = 0, exposure_jitter: float = 0.0, progress: bool = True, *,
                still_s: float = 1.0, map_spacing: float = 0.05, map_radius: float = 15.0,
-               map_max_height: float = 8.0, nthreads: int = 0, workers: int = 1) -> dict[str, Any]:
+               map_max_height: float = 8.0, nthreads: int = 0, workers: int = 1,
+               lidar: bool = False) -> dict[str, Any]:
     """Render `frames` stereo pairs of a synthetic forest and write the sequence files (see module doc).
 
     `still_s` (stationary start), `map_*` (ground-truth scan density, reach and height)
     and `nthreads` (ray caster threads, 0 = all) are for tests and benchmarks; `workers` > 1 renders
-    the frames in that many processes (the shading is single-threaded numpy). Returns the written
+    the frames in that many processes (the shading is single-threaded numpy); `lidar` adds the
+    LiDAR topic (forestslam.datasets.synth.lidar). Returns the written
     paths (`bag`, `gt`, `gt_cam`, `calib`, `gt_map`, `meta_file`) and the metadata (`meta`)."""
     from forestslam.config import load_config
     from forestslam.paths import config_path
@@ -103,7 +107,13 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
     world.scene  # noqa: B018 -- build the scene now, for the timing below
     t_world = time.perf_counter() - t_start
     paths = sequence_files(out, name)
-    _write_trajectories_and_calibration(world, paths, trajectory, seed, scale)
+    sensor = None
+    if lidar:
+        from forestslam.datasets.synth.lidar import SyntheticLidar
+
+        sensor = SyntheticLidar(world, still_s, nthreads=nthreads)
+    _write_trajectories_and_calibration(world, paths, trajectory, seed, scale,
+                                        None if sensor is None else sensor.T_cam_lidar)
 
     t0 = time.perf_counter()
     points, colors = world.ground_truth_scan(map_spacing, map_radius, map_max_height)
@@ -112,13 +122,15 @@ def synthesize(out_dir: str | os.PathLike, name: str, frames: int, trajectory: s
 
     images = _frame_stream(world, world_args, world_kwargs, frames, blur, exposure_jitter, workers, name, progress)
     t0 = time.perf_counter()
-    counts = _write_bag(paths["bag"], world, images, dataset)
+    counts = _write_bag(paths["bag"], world, images, dataset, None if sensor is None else sensor.messages())
     t_render = time.perf_counter() - t0
 
     gt_map = {"points": int(len(points)), "spacing_m": float(map_spacing), "radius_m": float(map_radius),
               "max_height_m": float(map_max_height)}
     meta = _metadata(world, dataset, paths, counts, gt_map, name=name, frames=frames, trajectory=trajectory,
                      seed=seed, scale=scale, blur=blur, exposure_jitter=exposure_jitter, still_s=still_s)
+    if sensor is not None:
+        meta["lidar"] = sensor.description()
     write_text_atomic(paths["meta_file"], json.dumps(meta, indent=2) + "\n")
     log.info("synthetic %s: %d frames in %.1f s (%.3f s/frame; world %.1f s, scan %.1f s), path %.1f m, %s",
              name, frames, t_render, t_render / frames, t_world, t_map, world.path_length_m, paths["bag"])
@@ -138,12 +150,15 @@ def _check_arguments(frames: int, trajectory: str, blur: int, exposure_jitter: f
 
 
 def _write_trajectories_and_calibration(world: ForestWorld, paths: dict[str, Path], trajectory: str, seed: int,
-                                        scale: float) -> None:
-    """The body and left-camera ground truth (TUM) at the image stamps, and the calibration YAML."""
+                                        scale: float, T_cam_lidar: np.ndarray | None = None) -> None:
+    """The body and left-camera ground truth (TUM) at the image stamps, and the calibration YAML
+    (with the LiDAR's `T_cam_lidar` when there is one)."""
     comment = [f"synthetic forest {trajectory}, seed {seed}, scale {scale}; T_body_cam in {paths['calib'].name}"]
     Trajectory(world.stamps, world.T_w_body, "body", comment).write_tum(paths["gt"])
     Trajectory(world.stamps, world.T_w_left, "left_camera", comment).write_tum(paths["gt_cam"])
-    calib_doc = {"calibration": world.calibration.to_config().model_dump(mode="json")}
+    calib_doc = {"calibration": world.calibration.to_config().model_dump(mode="json", exclude_none=True)}
+    if T_cam_lidar is not None:
+        calib_doc["calibration"]["T_cam_lidar"] = [[float(x) for x in row] for row in T_cam_lidar]
     write_text_atomic(paths["calib"], "# written by forest-slam synth\n" + yaml.safe_dump(calib_doc, sort_keys=False))
 
 
@@ -158,14 +173,15 @@ def _frame_stream(world: ForestWorld, world_args: tuple, world_kwargs: dict, fra
         yield float(world.stamps[i]), left, right
 
 
-def _write_bag(path: Path, world: ForestWorld, images, dataset) -> dict[str, int]:
-    """The ROS1 bag of the stereo `images` and the body poses at the ground-truth rate; message counts."""
+def _write_bag(path: Path, world: ForestWorld, images, dataset, extra_msgs=None) -> dict[str, int]:
+    """The ROS1 bag of the stereo `images`, the body poses at the ground-truth rate and `extra_msgs`
+    ((topic, type, stamp, message), e.g. LiDAR sweeps); message counts."""
     from forestslam.datasets.bagio import write_stereo_bag
 
     gt_stream = ((float(t), T) for t, T in zip(world.gt_stamps, world.gt_T_w_body))
     return write_stereo_bag(path, images, gt_stream, left_topic=dataset.left_topic,
                             right_topic=dataset.right_topic, gt_topic=dataset.gt_topic or "/gt_poses",
-                            encoding="rgb8", version="ros1")
+                            encoding="rgb8", version="ros1", extra_msgs=extra_msgs)
 
 
 def _metadata(world: ForestWorld, dataset, paths: dict[str, Path], counts: dict[str, int], gt_map: dict, *,
