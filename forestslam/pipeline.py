@@ -142,7 +142,8 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     renamed onto it when complete (forestslam.runfolder): a folder holding an earlier run is
     refused unless `overwrite`; a failed or interrupted run leaves `out` as it was. `atomic=False`
     writes straight into `out` (for sweeps, whose study folder is atomic as a whole).
-    `rerun`: also write a Rerun recording (.rrd) there (forestslam.reporting.rerun)."""
+    `rerun`: also write a Rerun recording (.rrd) there, or stream it to a spawned viewer when it is
+    `forestslam.reporting.rerun.VIEWER`."""
     from forestslam.runfolder import check_output_folder, output_folder
     from forestslam.datasets.sequence import open_sequence
 
@@ -168,8 +169,10 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
 
 def _inside(path: str | os.PathLike | None, out: Path, folder: Path) -> Path | None:
     """`path`, moved into the folder being written when it lies inside `out` (e.g. `--rerun OUT/run.rrd`)."""
-    if path is None:
-        return None
+    from forestslam.reporting.rerun import VIEWER
+
+    if path is None or str(path) == VIEWER:
+        return path
     p = Path(path).absolute()
     try:
         return folder / p.relative_to(out.absolute())

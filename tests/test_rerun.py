@@ -70,3 +70,30 @@ def test_rerun_file_must_end_in_rrd(tmp_path, capsys):
     assert main(["run", "--bag", str(bag), "--out", str(tmp_path / "o"), "--rerun", str(tmp_path / "a.txt")]) == 2
     assert "ends in .rrd" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_rerun_without_a_file_needs_a_display(tmp_path, capsys, monkeypatch):
+    bag = tmp_path / "x.bag"
+    bag.write_bytes(b"")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert main(["run", "--bag", str(bag), "--out", str(tmp_path / "o"), "--rerun"]) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ": error: " in ln]
+    assert len(lines) == 1 and "no display" in lines[0] and "--rerun FILE.rrd" in lines[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_rerun_without_a_file_streams_to_a_spawned_viewer(recorded, monkeypatch):
+    import rerun as rr
+
+    d, _ = recorded
+    spawned = []
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr(rr.RecordingStream, "spawn", lambda self, *a, **k: spawned.append(self))
+    rc = main(["run", "--bag", str(d / "seq" / "r.bag"), "--out", str(d / "live"), "--features", "orb+bf",
+               "--rerun", "--quiet"])
+    assert rc == 0 and len(spawned) == 1
+    assert (d / "live" / "metrics.json").is_file()
+    assert [str(p.relative_to(d)) for p in d.rglob("*.rrd")] == ["run/run.rrd"]     # the file run's, no other

@@ -129,12 +129,18 @@ def calibration_from_args(cfg, args: argparse.Namespace):
 
 def cmd_run(args: argparse.Namespace) -> int:
     from forestslam.pipeline import run_sequence
+    from forestslam.reporting.rerun import VIEWER, display_problem    # no rerun import: only the recorder does
 
     if not args.bag.exists():
         raise UserError(f"sequence not found: {args.bag}")
     cfg = config_from_args(args)
     cfg = calibration_from_args(cfg, args)
-    if args.rerun is not None and args.rerun.suffix != ".rrd":
+    if args.rerun == VIEWER:
+        problem = display_problem()
+        if problem:
+            raise UserError(f"--rerun without a file spawns the Rerun viewer, but {problem}; give --rerun FILE.rrd "
+                            f"to write a recording and open it elsewhere with `rerun FILE.rrd`")
+    elif args.rerun is not None and Path(args.rerun).suffix != ".rrd":
         raise UserError(f"--rerun {args.rerun}: a Rerun recording file ends in .rrd")
     metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, overwrite=args.overwrite,
                            rerun=args.rerun)
@@ -154,8 +160,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="T_body_cam (left camera in the body frame) replacing the calibration's: a YAML 4x4 "
                         "matrix, a mapping with T_body_cam [and body_name], or a Kalibr camchain-imucam "
                         "(inverse of cam0.T_cam_imu)")
-    p.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+    p.add_argument("--rerun", nargs="?", const="viewer", metavar="FILE.rrd",
                    help="also write a Rerun recording: images with keypoints, trajectories, keyframes, loops, "
-                        "map, per-frame scalars (open with `rerun FILE.rrd`)")
+                        "map, per-frame scalars (open with `rerun FILE.rrd`); without FILE, stream them live to a "
+                        "Rerun viewer spawned for the run (needs a display)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)

@@ -1,6 +1,8 @@
 """A Rerun recording of a run (`forest-slam run --rerun FILE.rrd`): rectified left images with the
 tracked keypoints, per-frame scalars on a `frame` timeline, keyframe poses, every trajectory, loop
-edges and the fused map, for replay in the Rerun viewer. rerun is imported only when a recorder is made.
+edges and the fused map, for replay in the Rerun viewer; with `--rerun` alone (VIEWER) the same
+goes live to a Rerun viewer spawned for the run, where there is a display. rerun is imported only
+when a recorder is made.
 
 Entity paths (world = the run's world, the first rectified left camera, OpenCV axes: RDF):
 
@@ -31,6 +33,16 @@ FRAME_TIMELINE = "frame"
 STAMP_TIMELINE = "stamp"
 COLORS = {"odometry": (31, 119, 180), "ba": (255, 127, 14), "slam": (44, 160, 44), "ground_truth": (60, 60, 60)}
 KEYFRAME_ARROW_M = 0.3
+VIEWER = "viewer"             # RerunRecorder's path for "stream to a spawned viewer, write no file"
+
+
+def display_problem() -> str | None:
+    """Why no viewer window can be opened here (None: a display is there)."""
+    import sys
+
+    if sys.platform in ("darwin", "win32") or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
+    return "there is no display (DISPLAY and WAYLAND_DISPLAY are not set)"
 
 
 def tracked_keypoints(res) -> np.ndarray | None:
@@ -42,26 +54,31 @@ def tracked_keypoints(res) -> np.ndarray | None:
 
 
 class RerunRecorder:
-    """Writes one .rrd file. Call `log_frame` for each tracked frame, `log_keyframe` for each keyframe,
-    `log_final` once at the end (which closes the file)."""
+    """Writes one .rrd file, or streams to a spawned viewer when `path` is VIEWER. Call `log_frame`
+    for each tracked frame, `log_keyframe` for each keyframe, `log_final` once at the end (which
+    closes the file)."""
 
     def __init__(self, path: str | os.PathLike, camera, *, jpeg_quality: int = 80):
         import rerun as rr
 
         self.rr = rr
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.camera = camera
         self.jpeg_quality = int(jpeg_quality)
         self.n_keyframes = 0
-        self.tmp = self.path.with_name(f".{self.path.stem}.tmp{self.path.suffix}")   # renamed at close
         self.rec = rr.RecordingStream(APP_ID, send_properties=False)
-        self.rec.save(self.tmp)
+        if str(path) == VIEWER:
+            self.path = self.tmp = None
+            self.rec.spawn()              # starts the `rerun` viewer (shipped with rerun-sdk) and connects
+        else:
+            self.path = Path(path)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp = self.path.with_name(f".{self.path.stem}.tmp{self.path.suffix}")   # renamed at close
+            self.rec.save(self.tmp)
         K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1.0]])
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
         self.rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, resolution=[camera.width, camera.height],
                                                       camera_xyz=rr.ViewCoordinates.RDF), static=True)
-        log.info("rerun recording: %s", self.path)
+        log.info("rerun recording: %s", self.path or "streamed to a spawned Rerun viewer")
 
     def _time(self, index: int, stamp: float) -> None:
         self.rec.set_time(FRAME_TIMELINE, sequence=int(index))
@@ -104,10 +121,10 @@ class RerunRecorder:
     def log_final(self, trajectories: Mapping[str, Any], *, ground_truth=None,
                   keyframe_poses: Mapping[str, Mapping[int, np.ndarray]] | None = None,
                   loops: list[tuple[int, int]] | None = None, best: str | None = None,
-                  map_ply: str | os.PathLike | None = None) -> Path:
+                  map_ply: str | os.PathLike | None = None) -> Path | None:
         """Trajectories (name -> Trajectory, in the run's world), the ground truth (already in that
         world), keyframe poses per trajectory, loop edges (i, j) between keyframes of `best`, and the
-        fused map read from `map_ply`; static. Closes the recording and returns its path."""
+        fused map read from `map_ply`; static. Closes the recording and returns its path (None: a viewer)."""
         rr, rec = self.rr, self.rec
         for name, t in trajectories.items():
             rec.log(f"world/trajectory/{name}", rr.LineStrips3D([np.asarray(t.positions, np.float32)],
@@ -141,5 +158,6 @@ class RerunRecorder:
             self.rec.flush()
             self.rec.disconnect()
             self.rec = None
-            os.replace(self.tmp, self.path)
-            log.info("rerun recording written: %s", self.path)
+            if self.tmp is not None:
+                os.replace(self.tmp, self.path)
+                log.info("rerun recording written: %s", self.path)
