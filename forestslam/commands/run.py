@@ -91,9 +91,10 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
                   f"{g['revisit_events_found']}/{g['revisit_events']} events, "
                   f"{g['true_revisit_keyframes_found']}/{g['true_revisit_keyframes']} keyframes")
     mp = (metrics.get("map") or {}).get("eval")
+    source = (metrics.get("map") or {}).get("source", "stereo")
     if mp:
         for name, m in mp.items():
-            print(f"map ({name}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m, "
+            print(f"map ({name}, {source}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m, "
                   f"completeness median {_fmt(m.get('completeness_median'), 4)} m, "
                   f"F-score@10cm {_fmt((m.get('fscore') or {}).get('10'))}")
     t = metrics.get("timings", {})
