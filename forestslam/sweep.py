@@ -67,11 +67,58 @@ def run_pipeline_task(task: SweepTask) -> dict[str, Any]:
         raise ValueError(f"task {task.name}: no bag given")
     cfg = config_from_dict(task.config or {}, f"<task {task.name}>")
     metrics = run_sequence(cfg, Path(task.bag), Path(task.out_dir), progress=False, atomic=False)  # the study folder is atomic
+    for name in task.kwargs.get("peers", ()):
+        metrics = peer_metrics(name, cfg, task, metrics)
     if task.kwargs.get("match_pictures"):
         mp = match_pictures(cfg, Path(task.bag), Path(task.out_dir) / "matches")
         if mp is not None:
             metrics = dict(metrics, match_eval=mp)
     return metrics
+
+
+PEERS = {"orbslam3": "ORB-SLAM3 stereo (pyorbslam3)"}     # other systems a study can run beside ours
+
+
+def peers_available(no_peers: bool = False) -> list[str]:
+    """The peers a study runs beside ours: ORB-SLAM3 when pyorbslam3 is installed (an optional extra)."""
+    from forestslam.peers import orbslam3
+
+    if no_peers:
+        return []
+    why = orbslam3.available()
+    if why:
+        log.info("no ORB-SLAM3 row: %s", why)
+        return []
+    return ["orbslam3"]
+
+
+def peer_metrics(name: str, cfg, task: SweepTask, metrics: dict[str, Any]) -> dict[str, Any]:
+    """`metrics` with the peer's trajectory evaluated like ours (metrics['trajectories'][name], plus
+    its frames/s) after running it on the task's bag (same images, same blur) into out_dir/<name>.
+    A peer that fails is logged and left out (metrics['peer_errors'][name]): it is not our run."""
+    from forestslam.datasets.trajectory import Trajectory
+    from forestslam.errors import UserError
+    from forestslam.evaluation.trajectory import evaluate
+    from forestslam.peers import orbslam3
+
+    if name != "orbslam3":
+        raise ValueError(f"unknown peer {name!r}; known: {', '.join(PEERS)}")
+    out = dict(metrics, trajectories=dict(metrics.get("trajectories") or {}))
+    t0 = time.perf_counter()
+    try:
+        res = orbslam3.run_orbslam3(task.bag, Path(task.out_dir) / name, dataset=cfg.dataset.model_dump(),
+                                    calibration=None if cfg.calibration is None else cfg.calibration.model_dump(),
+                                    degradation=cfg.degradation.model_dump())
+    except UserError as e:
+        log.error("peer %s failed on %s: %s", name, task.bag, e)
+        out["peer_errors"] = {**out.get("peer_errors", {}), name: str(e)}
+        return out
+    wall = time.perf_counter() - t0
+    if res.ground_truth is not None and "rpe_segment_m" in metrics:
+        m = evaluate(Trajectory.read_tum(res.trajectory), Trajectory.read_tum(res.ground_truth),
+                     segment_m=metrics["rpe_segment_m"], mono=False, name=name).to_dict()
+        out["trajectories"][name] = {**m, "fps": res.frames / max(wall, 1e-9), "vocabulary": res.vocabulary}
+    return out
 
 
 def match_pictures(cfg, bag: Path, out: Path) -> dict[str, Any] | None:
@@ -307,6 +354,11 @@ def results_table_markdown(results: Sequence[SweepResult]) -> str:
 TRAJECTORY_ORDER = ("odometry", "ba", "slam")
 
 
+def _label(trajectory: str) -> str:
+    """Column or row name of a trajectory in a study table: ours, or a peer system's."""
+    return PEERS.get(trajectory, f"ours {trajectory}")
+
+
 def _trajectory_names(results: Sequence[SweepResult]) -> list[str]:
     names: list[str] = []
     for r in results:
@@ -365,6 +417,7 @@ def ablation_tables(results: Sequence[SweepResult], *, features: Sequence[str], 
             data[key][traj] = vals
             for bag in bags:
                 rows = [[f] + [_cell(by_key.get((bag, f, k)), traj, key) for k in blurs] for f in features]
+                rows += _peer_ablation_rows(by_key, bag, features, blurs, found, key, data)
                 rows += _published_ablation_rows(bag, blurs) if key == "rpe_median_pct" and traj == "odometry" else []
                 md.append(f"{title} by motion-blur kernel size K ({traj} trajectory) on {bag}\n\n" + _md(cols, rows))
             if len(bags) > 1:
@@ -377,6 +430,19 @@ def ablation_tables(results: Sequence[SweepResult], *, features: Sequence[str], 
 
 def _fmt(v: float | None) -> str:
     return "—" if v is None else f"{v:.3f}"
+
+
+def _peer_ablation_rows(by_key: Mapping, bag: str, features: Sequence[str], blurs: Sequence[int],
+                        found: Sequence[str], key: str, data: dict[str, Any]) -> list[list[str]]:
+    """A row per peer system (ORB-SLAM3), which ran once per (bag, K) beside one of the feature
+    runs; its values also go to data[key][peer][bag][K]."""
+    rows = []
+    for peer in (p for p in PEERS if p in found):
+        cells = {k: next((r for f in features if _value(r := by_key.get((bag, f, k)), peer, key) is not None), None)
+                 for k in blurs}
+        rows.append([PEERS[peer]] + [_cell(cells[k], peer, key) if cells[k] else "—" for k in blurs])
+        data[key].setdefault(peer, {})[bag] = {k: _value(cells[k], peer, key) for k in blurs}
+    return rows
 
 
 def _published_ablation_rows(bag: str, blurs: Sequence[int]) -> list[list[str]]:
@@ -413,7 +479,7 @@ def leaderboard_tables(results: Sequence[SweepResult]) -> tuple[str, dict[str, A
     seqs = [(r.params.get("sequence") or r.name, published.match_sequence(r.params.get("sequence") or r.name), r)
             for r in results]
     systems = list(published.LEADERBOARD_RPE_MEDIAN_PCT) if any(s for _, s, _ in seqs) else []
-    headers = ["sequence", "path m", "segment m"] + [f"ours {t}" for t in trajs] + systems
+    headers = ["sequence", "path m", "segment m"] + [_label(t) for t in trajs] + systems
     rows, data = [], {"sequences": {}, "average": {}}
     ours: dict[str, list[float | None]] = {t: [] for t in trajs}
     pub: dict[str, list[float | None]] = {s: [] for s in systems}
@@ -445,12 +511,12 @@ def leaderboard_tables(results: Sequence[SweepResult]) -> tuple[str, dict[str, A
     # average over every sequence; published columns only when every sequence is a real one
     rows.append([f"average ({len(seqs)})", "", ""] + [avg_cells(ours[t]) for t in trajs]
                 + [avg_cells(pub[s]) if all_real else "" for s in systems])
-    data["average"] = {f"ours {t}": _mean(ours[t]) for t in trajs}
+    data["average"] = {_label(t): _mean(ours[t]) for t in trajs}
     if matched and not all_real:   # the comparable average: ours and theirs over the same sequences
         rows.append([f"average ({len(matched)} BotanicGarden)", "", ""]
                     + [avg_cells([ours[t][k] for k in matched]) for t in trajs] + [avg_cells(pub[s]) for s in systems])
     if matched:
-        data["average_botanicgarden"] = {**{f"ours {t}": _mean([ours[t][k] for k in matched]) for t in trajs},
+        data["average_botanicgarden"] = {**{_label(t): _mean([ours[t][k] for k in matched]) for t in trajs},
                                          **{s: _mean(pub[s]) for s in systems}}
     md = "Median RPE % (evo point_distance_error_ratio; 20 m segments below a 300 m path, else 100 m)\n\n"
     md += _md(headers, rows)
@@ -462,7 +528,7 @@ def leaderboard_tables(results: Sequence[SweepResult]) -> tuple[str, dict[str, A
     ate_rows = [[name] + [_cell(r, t, "ate_rmse_m") for t in trajs] for name, _, r in seqs]
     ate_rows.append(["average"] + ["—" if (m := _mean([_value(r, t, "ate_rmse_m") for _, _, r in seqs])) is None
                                    else f"{m:.3f}" for t in trajs])
-    md += "\nATE RMSE m (Umeyama SE(3); Sim(3) for monocular)\n\n" + _md(["sequence"] + [f"ours {t}" for t in trajs],
+    md += "\nATE RMSE m (Umeyama SE(3); Sim(3) for monocular)\n\n" + _md(["sequence"] + [_label(t) for t in trajs],
                                                                          ate_rows)
     return md, data
 

@@ -83,6 +83,34 @@ def test_task_names_must_be_unique(tmp_path: Path):
 _DRIFT = {"orb+bf": 0.004, "aliked+lightglue": 0.0005}
 
 
+@pytest.fixture(autouse=True)
+def _no_peer_unless_asked(monkeypatch):
+    """The stand-in bags are empty: no real ORB-SLAM3 on them, even where pyorbslam3 is installed."""
+    from forestslam.peers import orbslam3
+
+    monkeypatch.setattr(orbslam3, "available", lambda: "pyorbslam3 is not used by these tests")
+
+
+def _fake_peer(monkeypatch) -> list:
+    """ORB-SLAM3 'installed': a stand-in that writes a 1 % long trajectory (blur makes it worse)."""
+    from forestslam.peers import orbslam3
+
+    calls: list = []
+
+    def run(bag, out, *, dataset=None, calibration=None, degradation=None, **kw):
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        k = (degradation or {}).get("blur_kernel", 0)
+        _line(300, 0.1 * (1.01 + 0.001 * k), 1.0).write_tum(out / orbslam3.TRAJECTORY_FILE)
+        _line(300, 0.1, 1.0).write_tum(out / orbslam3.GT_FILE)
+        calls.append((Path(bag).name, k))
+        return orbslam3.PeerResult(out / orbslam3.TRAJECTORY_FILE, out / orbslam3.GT_FILE, "trained here", 300, {})
+
+    monkeypatch.setattr(orbslam3, "available", lambda: None)
+    monkeypatch.setattr(orbslam3, "run_orbslam3", run)
+    return calls
+
+
 def _fake_run_sequence(cfg, bag, out, *, progress=False, atomic=True, shares=None):
     """A pipeline stand-in: drift grows with blur, faster for ORB; SuperPoint+SuperGlue has no weights.
     `shares`: trajectory name -> its share of the drift (default: the odometry alone)."""
@@ -174,3 +202,36 @@ def test_leaderboard_puts_published_rows_beside_real_sequences(tmp_path, monkeyp
     assert avg_bg == f"| average (1 BotanicGarden) |  |  | {ours[0]:.3f} | 0.823 | 5.823 | 5.220 | 4.118 | 3.859 |"
     assert "ATE RMSE m" in out and (tmp_path / "lb" / "leaderboard.json").is_file()
 
+
+
+def test_leaderboard_and_ablation_get_an_orbslam3_row_where_pyorbslam3_is_installed(tmp_path, monkeypatch, capsys):
+    import forestslam.pipeline
+    from forestslam.cli import main
+
+    monkeypatch.setattr(forestslam.pipeline, "run_sequence", _fake_run_sequence)
+    calls = _fake_peer(monkeypatch)
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    (bags / "forest_loop.bag").write_bytes(b"")
+    assert main(["leaderboard", "--bags", str(bags), "--out", str(tmp_path / "lb"), "--serial",
+                 "--set", "features.name=orb+bf"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    h = next(k for k, line in enumerate(lines) if line.startswith("| sequence | path m | segment m |"))
+    assert lines[h].endswith("| ours odometry | ORB-SLAM3 stereo (pyorbslam3) |")
+    want = evaluate(_line(300, 0.101, 1.0), _line(300, 0.1, 1.0), segment_m=5.0).rpe_median_pct
+    assert float(lines[h + 2].strip("| ").split(" | ")[-1]) == pytest.approx(want, abs=6e-4)
+    assert calls == [("forest_loop.bag", 0)]
+
+    bag = tmp_path / "seq.bag"
+    bag.write_bytes(b"")
+    assert main(["ablate", "--bag", str(bag), "--features", "orb+bf,aliked+lightglue", "--blur", "0,10",
+                 "--out", str(tmp_path / "abl"), "--serial", "--no-match-pictures"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    i = lines.index("| features | K=0 | K=10 |")
+    assert lines[i + 2].startswith("| orb+bf | ") and lines[i + 3].startswith("| aliked+lightglue | ")
+    row = lines[i + 4].strip("| ").split(" | ")
+    assert row[0] == "ORB-SLAM3 stereo (pyorbslam3)" and float(row[2]) > float(row[1])   # the blur reached it
+    assert calls[1:] == [("seq.bag", 0), ("seq.bag", 10)]                  # once per blur, not per features
+    assert main(["ablate", "--bag", str(bag), "--features", "orb+bf", "--blur", "0", "--out", str(tmp_path / "ab2"),
+                 "--serial", "--no-match-pictures", "--no-peers"]) == 0
+    assert "ORB-SLAM3" not in capsys.readouterr().out and len(calls) == 3

@@ -18,6 +18,8 @@ def add_sweep_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", help="Ray cluster address (default: a local Ray instance)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: all)")
     p.add_argument("--serial", action="store_true", help="run the tasks one after the other in this process")
+    p.add_argument("--no-peers", action="store_true",
+                   help="no ORB-SLAM3 row, even where pyorbslam3 (the optional extra) is installed")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -51,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.errors import UserError
     from forestslam.runfolder import check_output_folder, output_folder
-    from forestslam.sweep import SweepTask, ablation_tables, relocate_results, run_grid, task_config, write_study
+    from forestslam.sweep import (SweepTask, ablation_tables, peers_available, relocate_results, run_grid,
+                                  task_config, write_study)
 
     bags = ([args.bag] if args.bag else []) + list(args.bags)
     if not bags:
@@ -74,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if unknown := [t for t in trajectories if t not in ("odometry", "ba", "slam")]:
         raise UserError(f"--trajectory: unknown {', '.join(unknown)} (choose from odometry, ba, slam)")
     worst = max(blurs)
+    peers = peers_available(args.no_peers)      # ORB-SLAM3 once per (bag, K), beside the first features' run
     check_output_folder(args.out, args.overwrite)
     with output_folder(args.out, args.overwrite, "ablate") as tmp:
         tasks = []
@@ -84,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
                     tasks.append(SweepTask(name=f"{stem}/{f}/K{k}", out_dir=str(tmp / stem / f / f"blur{k}"),
                                            params={"bag": stem, "features": f, "blur": k}, config=cfg,
                                            bag=str(bag.resolve()),
-                                           kwargs={"match_pictures": k == worst and not args.no_match_pictures}))
+                                           kwargs={"match_pictures": k == worst and not args.no_match_pictures,
+                                                   "peers": peers if f == features[0] else []}))
         results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
         results = relocate_results(results, tmp, args.out)
         md, data = ablation_tables(results, features=features, blurs=blurs, trajectories=trajectories)

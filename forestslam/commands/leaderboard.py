@@ -34,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
     from forestslam.config import load_config
     from forestslam.errors import UserError
     from forestslam.runfolder import check_output_folder, output_folder
-    from forestslam.sweep import SweepTask, leaderboard_tables, relocate_results, run_grid, task_config, write_study
+    from forestslam.sweep import (SweepTask, leaderboard_tables, peers_available, relocate_results, run_grid,
+                                  task_config, write_study)
 
     if not args.bags.is_dir():
         raise UserError(f"--bags must be a folder of sequences: {args.bags}")
@@ -44,9 +45,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"no sequences (*.bag, ROS2 bag folders, image folders) in {args.bags}; it has: {have}")
     cfg = task_config(load_config(args.config, args.set).model_dump(mode="json"))
     check_output_folder(args.out, args.overwrite)
+    peers = peers_available(args.no_peers)      # an ORB-SLAM3 column where pyorbslam3 is installed
     with output_folder(args.out, args.overwrite, "leaderboard") as tmp:
         tasks = [SweepTask(name=p.stem, out_dir=str(tmp / p.stem), params={"sequence": p.stem}, config=cfg,
-                           bag=str(p.resolve())) for p in seqs]
+                           bag=str(p.resolve()), kwargs={"peers": peers}) for p in seqs]
         results = run_grid(tasks, ray_address=args.ray_address, num_cpus=args.num_cpus, use_ray=not args.serial)
         results = relocate_results(results, tmp, args.out)
         md, data = leaderboard_tables(results)

@@ -178,19 +178,24 @@ def _grey(img: np.ndarray) -> np.ndarray:
 
 
 def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settings: str, tum: str, log_path: str,
-           queue) -> None:
-    """In the child process: run ORB-SLAM3 on every rectified pair, save its TUM trajectory."""
+           queue, degradation: dict | None = None) -> None:
+    """In the child process: run ORB-SLAM3 on every rectified pair (degraded first as `degradation`,
+    a DegradationConfig dict, says: the ablation's blur), save its TUM trajectory."""
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)                            # ORB-SLAM3 talks on stdout: into the log
     import pyorbslam3 as pos
 
+    from forestslam.config import DegradationConfig
+    from frontend.degrade import apply_degradation
+
+    degrade = None if degradation is None else DegradationConfig.model_validate(degradation)
     seq = _open(Path(bag), dataset, calibration)
     states: dict[str, int] = {}
     n = 0
     slam = pos.Slam(vocab_file=vocab, settings_file=settings, sensor=pos.Sensor.STEREO, use_viewer=False)
     try:
         for frame in seq:
-            f = seq.calibration.rectify(frame)
+            f = seq.calibration.rectify(apply_degradation(frame, degrade))
             res = slam.track_stereo(_grey(f.left), _grey(f.right), float(f.stamp))
             s = str(res.state).split(".")[-1]
             states[s] = states.get(s, 0) + 1
@@ -204,10 +209,11 @@ def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settin
 
 def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dict | None = None,
                  calibration: dict | None = None, vocabulary: str | os.PathLike | None = None,
-                 n_features: int = 1200, vocab_images: int = 40) -> PeerResult:
+                 n_features: int = 1200, vocab_images: int = 40, degradation: dict | None = None) -> PeerResult:
     """ORB-SLAM3 stereo on `bag`; writes `out/trajectory_orbslam3.tum` (left camera, our world: the first
     rectified left camera), the settings, the log, the ground truth of the left camera when the sequence
-    has one, and the trained vocabulary when no official one is found."""
+    has one, and the trained vocabulary when no official one is found. `degradation` (DegradationConfig
+    dict) blurs the images as in an ablation run."""
     why = available()
     if why:
         raise UserError(why)
@@ -244,7 +250,7 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(str(bag), dataset, calibration, str(vocab), str(settings), str(raw),
-                                         str(out / LOG_FILE), q))
+                                         str(out / LOG_FILE), q, degradation))
     p.start()
     p.join()
     if p.exitcode != 0 or not raw.is_file():
