@@ -195,11 +195,12 @@ class ScaleFromLidar:
     scale_median: float              # metres per trajectory unit (median over the pairs used)
 
 
-def _sweep_cloud(scan: LidarScan, cfg: MappingConfig, voxel_m: float):
-    """A sweep as a small Open3D cloud with normals (LiDAR frame, in range, voxelised)."""
+def _sweep_cloud(scan: LidarScan, cfg: MappingConfig, voxel_m: float, max_range_m: float):
+    """A sweep as a small Open3D cloud with normals (LiDAR frame, within the range limits and
+    `max_range_m`, voxelised)."""
     import open3d as o3d
 
-    p = scan.points_l[_in_range(scan.points_l, cfg)]
+    p = scan.points_l[_in_range(scan.points_l, cfg) & (np.linalg.norm(scan.points_l, axis=1) <= max_range_m)]
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(voxel_m)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_m, max_nn=20))
     return pcd, float(np.median(scan.times)) if len(scan.times) else scan.stamp
@@ -207,12 +208,15 @@ def _sweep_cloud(scan: LidarScan, cfg: MappingConfig, voxel_m: float):
 
 def scale_from_lidar(scans: Iterable[LidarScan], stamps: np.ndarray, T_w_c: np.ndarray, T_cam_lidar: np.ndarray,
                      cfg: MappingConfig, *, gap: int = 3, voxel_m: float = 0.08, min_motion_m: float = 0.05,
-                     min_fitness: float = 0.5) -> ScaleFromLidar:
+                     min_fitness: float = 0.5, max_range_m: float = 8.0) -> ScaleFromLidar:
     """Give a scale-free trajectory (`T_w_c` at `stamps`, e.g. monocular odometry with unit steps)
     metric steps: sweep k is registered to sweep k - `gap` (point-to-plane ICP, started from the
-    trajectory's relative pose at the scale measured so far), the camera displacement it measures over the trajectory's over
-    the same interval is a local scale; the scales (median of 5) are interpolated at each step of
-    the trajectory, whose rotations are kept. Pairs that moved less than `min_motion_m` or register
+    trajectory's relative pose at the scale measured so far); the camera displacement it measures
+    over the trajectory's over the same interval is a local scale; the scales (median of 5) are
+    interpolated at each step of the trajectory, whose rotations are kept. Only points within
+    `max_range_m` are registered: farther ones lie on rings a metre or more apart, whose normals are
+    wrong, and pull the registration towards no motion (from the true motion, 23 % short with 14 m
+    on the synthetic forest, 3 % with 7 m). Pairs that moved less than `min_motion_m` or register
     with a fitness below `min_fitness` are left out; with none left the trajectory is returned as it was."""
     import open3d as o3d
 
@@ -222,7 +226,7 @@ def scale_from_lidar(scans: Iterable[LidarScan], stamps: np.ndarray, T_w_c: np.n
     recent: list = []
     t_mid, ratio, n_pairs = [], [], 0
     for scan in scans:
-        recent.append(_sweep_cloud(scan, cfg, voxel_m))
+        recent.append(_sweep_cloud(scan, cfg, voxel_m, max_range_m))
         if len(recent) <= gap:
             continue
         (tgt, ta), (src, tb) = recent.pop(0), recent[-1]
