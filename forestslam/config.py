@@ -105,8 +105,14 @@ class CalibrationConfig(_Strict):
     T_left_right: list[list[float]]            # right camera in the left camera frame
     T_body_cam: list[list[float]] = Field(default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
     body_name: str = "body"
+    T_cam_lidar: list[list[float]] | None = None   # the LiDAR frame in the left camera frame (LiDAR maps)
 
     _v1 = field_validator("T_left_right", "T_body_cam")(check_rigid)
+
+    @field_validator("T_cam_lidar")
+    @classmethod
+    def _rigid_or_none(cls, v: list[list[float]] | None) -> list[list[float]] | None:
+        return None if v is None else check_rigid(v)
 
     @field_validator("T_left_right")
     @classmethod
@@ -136,6 +142,7 @@ class DatasetConfig(_Strict):
     left_topic: str = "/dalsa_rgb/left/image_raw"
     right_topic: str = "/dalsa_rgb/right/image_raw"
     gt_topic: str | None = "/gt_poses"
+    lidar_topic: str | None = "/velodyne_points"
     pair_tolerance_s: float = 0.005
     start: int = 0
     end: int | None = None

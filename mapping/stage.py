@@ -12,6 +12,7 @@ from frontend.types import Keyframe, StereoCamera
 from mapping.cloud import DepthView, depth_view, fused_keyframe_cloud, keyframe_cloud
 from mapping.config import MappingConfig
 from mapping.fusion import MapBuilder
+from mapping.voxel import VoxelAccumulator
 
 
 class MapFusion:
@@ -63,3 +64,9 @@ class MapFusion:
         """The map with these keyframe poses (T_w_c of each keyframe id)."""
         self._build_ready(final=True)
         return self.builder.fuse(kf_poses)
+
+    def accumulate(self, kf_poses: dict[int, np.ndarray]) -> VoxelAccumulator:
+        """Every keyframe cloud (the pending ones built now) with these poses in a voxel
+        accumulator, to which other clouds (LiDAR sweeps) can be added before `finish_map`."""
+        self._build_ready(final=True)
+        return self.builder.accumulate(kf_poses)

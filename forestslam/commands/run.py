@@ -92,9 +92,10 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
                   f"{g['revisit_events_found']}/{g['revisit_events']} events, "
                   f"{g['true_revisit_keyframes_found']}/{g['true_revisit_keyframes']} keyframes")
     mp = (metrics.get("map") or {}).get("eval")
+    source = (metrics.get("map") or {}).get("source", "stereo")
     if mp:
         for name, m in mp.items():
-            print(f"map ({name}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m "
+            print(f"map ({name}, {source}): accuracy median {_fmt(m.get('accuracy_median'), 4)} m "
                   f"({str(m.get('accuracy_method', '')).replace('_', '-')}), "
                   f"completeness median {_fmt(m.get('completeness_median'), 4)} m, "
                   f"F-score@10cm {_fmt((m.get('fscore') or {}).get('10'))}")
@@ -131,12 +132,18 @@ def calibration_from_args(cfg, args: argparse.Namespace):
 
 def cmd_run(args: argparse.Namespace) -> int:
     from forestslam.pipeline import run_sequence
+    from forestslam.reporting.rerun import VIEWER, display_problem    # no rerun import: only the recorder does
 
     if not args.bag.exists():
         raise UserError(f"sequence not found: {args.bag}")
     cfg = config_from_args(args)
     cfg = calibration_from_args(cfg, args)
-    if args.rerun is not None and args.rerun.suffix != ".rrd":
+    if args.rerun == VIEWER:
+        problem = display_problem()
+        if problem:
+            raise UserError(f"--rerun without a file spawns the Rerun viewer, but {problem}; give --rerun FILE.rrd "
+                            f"to write a recording and open it elsewhere with `rerun FILE.rrd`")
+    elif args.rerun is not None and Path(args.rerun).suffix != ".rrd":
         raise UserError(f"--rerun {args.rerun}: a Rerun recording file ends in .rrd")
     metrics = run_sequence(cfg, args.bag, args.out, progress=not args.quiet, overwrite=args.overwrite,
                            rerun=args.rerun, record=args.record)
@@ -156,9 +163,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="T_body_cam (left camera in the body frame) replacing the calibration's: a YAML 4x4 "
                         "matrix, a mapping with T_body_cam [and body_name], or a Kalibr camchain-imucam "
                         "(inverse of cam0.T_cam_imu)")
-    p.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+    p.add_argument("--rerun", nargs="?", const="viewer", metavar="FILE.rrd",
                    help="also write a Rerun recording: images with keypoints, trajectories, keyframes, loops, "
-                        "map, per-frame scalars (open with `rerun FILE.rrd`)")
+                        "map, per-frame scalars (open with `rerun FILE.rrd`); without FILE, stream them live to a "
+                        "Rerun viewer spawned for the run (needs a display)")
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="also write the Tracking stage's output (every frame and keyframe packet, calibration, "
                         "config, ground truth) into FILE, a versioned .npz that `forest-slam replay` runs the "
