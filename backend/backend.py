@@ -91,13 +91,21 @@ class Backend:
         self.models.set_keyframe_blur(kf.id, None if kf.blur is None else kf.blur.horizontal_px)
 
         stats.n_reobserved, stats.n_new_landmarks = self._associate(kf)
+        self._store_odometry_information(kf)
         window = self._order[-self.cfg.window_size:]
         stats.between_added = self._ensure_connected(window)
+        if self.cfg.odometry_factors == "all":
+            stats.between_added += self._odometry_factors([kf.id])
         candidates = {lm for k in window for lm in self.tracks.landmarks_of_keyframe(k)}
         local_bundle_adjustment(self.tracks, self._poses, window, self._gauge_kf, list(self._betweens.values()),
                                 self.models, stats)
+        if self.cfg.odometry_factors == "guard":
+            beyond = [k for k in window if self._link_chi2(k) > GUARD_CHI2]
+            if added := self._odometry_factors(beyond):
+                stats.between_added += added
+                local_bundle_adjustment(self.tracks, self._poses, window, self._gauge_kf,
+                                        list(self._betweens.values()), self.models, LocalBAStats(kf.id))
         stats.n_culled = cull_landmarks(self.tracks, candidates, kf.id)
-        self._store_odometry_information(kf)
         stats.odometry_chi2 = self._link_chi2(kf.id)
         stats.time_ms = (time.perf_counter() - t0) * 1e3
         self.stats.append(stats)
@@ -155,6 +163,22 @@ class Backend:
         P = np.asarray(st.points_c, float).reshape(-1, 3).copy()
         P[~np.asarray(st.valid, bool).reshape(-1)] = np.nan
         self._last_points = (kf.id, P)
+
+    def _odometry_factors(self, keyframes: list[int]) -> int:
+        """A between factor with the front end's own uncertainty (`_odo_info`, times
+        cfg.odometry_information_scale) on the link of each of `keyframes` that has that uncertainty
+        and no between factor yet (the guard acting). Returns how many were added."""
+        added = 0
+        for k in keyframes:
+            if k in self._betweens or k not in self._odo_info:
+                continue
+            prev, T_prev_c = self._prev[k]
+            info = self._odo_info[k] * self.cfg.odometry_information_scale
+            if not np.linalg.eigvalsh(info)[0] > 1e-9:      # a degenerate link (too few or collinear points)
+                continue
+            self._betweens[k] = Between(prev, k, T_prev_c, gtsam.noiseModel.Gaussian.Information(info))
+            added += 1
+        return added
 
     def odometry_disagreement(self) -> dict[int, float]:
         """The guard: kf -> squared Mahalanobis distance between the optimised relative motion from

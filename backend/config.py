@@ -26,6 +26,12 @@ class BackendConfig(BaseModel):
     use_mono_observations: bool = True          # a re-observation without a stereo match -> projection factor
     min_observations_between: int = 20          # fewer shared landmarks -> add an odometry between factor
     odometry_sigma_rot_deg: float = Field(1.0, gt=0)
+    # The guard acting: "guard" gives a keyframe link on which local BA leaves the front end's relative motion
+    # beyond its uncertainty (chi2 > GUARD_CHI2) a between factor with that uncertainty (pose_information, times
+    # odometry_information_scale: the information leaves out correlated errors) and runs local BA again;
+    # "all" gives every link one; "off" only reports (docs/experiments.md)
+    odometry_factors: Literal["off", "guard", "all"] = "off"
+    odometry_information_scale: float = Field(0.25, gt=0)
     odometry_sigma_trans_m: float = Field(0.05, gt=0)
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
     # LM stops below this relative error decrease; 1e-3 halves the cost but costs BA accuracy on loop2000

@@ -153,6 +153,30 @@ def test_the_guard_flags_links_where_ba_and_the_front_end_disagree_beyond_its_un
     assert m["beyond"] == len(poses) - 1 and m["worst_keyframes"][0] == max(chi2, key=chi2.get)
 
 
+def test_the_guard_acting_holds_ba_to_the_front_end_where_they_disagree():
+    # biased disparities on every other keyframe, weighed as if sharp: local BA leaves the (true)
+    # front-end motion; "guard" gives the links it leaves beyond their uncertainty a between factor
+    rng, poses, pts, _ = _scene(n_kf=16, n_pts=500, seed=3)
+    seq = make_sequence(poses, pts, CAM, rng, pixel_noise=0.2)               # front end = truth
+    _blurred_disparities(seq, every=2, bias_px=1.0)
+    err, m = {}, {}
+    for mode in ("off", "guard", "all"):
+        be, stats = _run(seq, BackendConfig(blur_disparity_sigma=0.0, odometry_factors=mode), global_opt=False)
+        err[mode] = _max_errors(poses, be.keyframe_poses())[0]
+        m[mode] = be.metrics()
+    assert err["off"] > 0.02 and m["off"]["ba_vs_odometry"]["beyond"] > 0
+    assert m["off"]["odometry_between_factors"] == 0
+    assert m["guard"]["odometry_between_factors"] > 0
+    assert m["guard"]["ba_vs_odometry"]["beyond"] < m["off"]["ba_vs_odometry"]["beyond"]
+    assert err["guard"] < 0.5 * err["off"]
+    assert m["all"]["odometry_between_factors"] == len(poses) - 1 and err["all"] < 0.5 * err["off"]
+    # where they agree the guard adds nothing: the same poses as without it
+    clean = make_sequence(poses, pts, CAM, np.random.default_rng(5), pixel_noise=0.2)
+    runs = [_run(clean, BackendConfig(odometry_factors=mode), global_opt=False)[0] for mode in ("off", "guard")]
+    assert runs[1].metrics()["odometry_between_factors"] == 0
+    assert all(np.array_equal(runs[0].keyframe_poses()[k], T) for k, T in runs[1].keyframe_poses().items())
+
+
 def test_robust_kernel_and_outlier_removal_survive_ten_percent_gross_outliers():
     rng, poses, pts, fe = _scene(seed=1)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, outlier_fraction=0.10)
