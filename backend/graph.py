@@ -79,6 +79,8 @@ class FactorModels:
         if excess <= 0.0:
             return
         s_r = float(np.hypot(cfg.pixel_sigma, excess))
+        if cfg.blur_disparity_max_sigma_px is not None:
+            s_r = max(cfg.pixel_sigma, min(s_r, cfg.blur_disparity_max_sigma_px))
         self._right_sigma[kf_id] = s_r
         self._stereo_kf[kf_id] = gtsam.noiseModel.Robust.Create(
             self._huber, gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.pixel_sigma, s_r, cfg.pixel_sigma])))

@@ -129,14 +129,19 @@ def test_blurred_keyframes_disparities_weigh_less_so_their_bias_does_not_shorten
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.2)
     _blurred_disparities(seq, every=2, bias_px=1.0)
     errors = {}
-    for sigma in (0.0, BackendConfig().blur_disparity_sigma):
-        be, stats = _run(seq, BackendConfig(blur_disparity_sigma=sigma), global_opt=False)
-        errors[sigma] = _max_errors(poses, be.keyframe_poses())[0]
-        if sigma:
+    sigma = BackendConfig().blur_disparity_sigma
+    for name, cfg in (("sharp model", BackendConfig(blur_disparity_sigma=0.0)),
+                      ("uncapped", BackendConfig(blur_disparity_max_sigma_px=None)), ("default", BackendConfig())):
+        be, stats = _run(seq, cfg, global_opt=False)
+        errors[name] = _max_errors(poses, be.keyframe_poses())[0]
+        if name == "uncapped":
             assert be.models.right_sigma(1) == pytest.approx(np.hypot(0.25, sigma * (10.0 - 2.0)))
-            assert be.models.right_sigma(2) == BackendConfig().pixel_sigma      # a sharp keyframe
-    assert errors[0.0] > 0.02                                  # the biased disparities pull the poses
-    assert errors[BackendConfig().blur_disparity_sigma] < 0.5 * errors[0.0]
+        if name == "default":                                  # 10 px of row blur: at the cap
+            assert be.models.right_sigma(1) == BackendConfig().blur_disparity_max_sigma_px
+        assert be.models.right_sigma(2) == BackendConfig().pixel_sigma          # a sharp keyframe
+    assert errors["sharp model"] > 0.02                        # the biased disparities pull the poses
+    assert errors["uncapped"] < 0.5 * errors["sharp model"]
+    assert errors["default"] < errors["sharp model"]
 
 
 def test_the_guard_flags_links_where_ba_and_the_front_end_disagree_beyond_its_uncertainty():
