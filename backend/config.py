@@ -19,7 +19,7 @@ class BackendConfig(BaseModel):
     # the rows gets uR sigma hypot(pixel_sigma, blur_disparity_sigma * (K - sharp_blur_px)) (docs/experiments.md)
     blur_disparity_sigma: float = Field(0.4, ge=0)   # px per px of blur; 0 = off (the sharp-image model everywhere)
     sharp_blur_px: float = Field(2.0, ge=0)          # sharp forest images read up to this along the rows
-    # ... at most this: looser, heavy blur (K = 20) leaves BA too few disparities to hold the scale (docs/experiments.md)
+    # the uR sigma at most: looser, heavy blur (K = 20) leaves BA too few disparities to hold the scale (docs/experiments.md)
     blur_disparity_max_sigma_px: float | None = Field(0.5, gt=0)    # None = no cap
     # Huber kernel on stereo/projection factors (sigmas): low, so skewed error tails do not shorten the path
     huber_k: float = Field(0.5, gt=0)
