@@ -117,6 +117,9 @@ def test_replay_changes_only_the_later_stages(run, tmp_path):
     with pytest.raises(UserError, match="features.max_keypoints=5.*front end"):
         replay_record(rec, tmp_path / "no", overrides=["features.max_keypoints=5"], progress=False)
     assert not (tmp_path / "no").exists()
+    with pytest.raises(UserError, match="mapping.source lidar reads the LiDAR sweeps from the bag"):
+        replay_record(rec, tmp_path / "lidar", overrides=["mapping.source=lidar"], progress=False)
+    assert not (tmp_path / "lidar").exists()
 
 
 def test_a_record_outlives_a_setting_removed_since(run, tmp_path):
