@@ -8,16 +8,11 @@ from pathlib import Path
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from forestslam.commands.run import print_summary
+    from forestslam.commands.run import overrides_from_args, print_summary
     from forestslam.pipeline import replay_record
 
-    overrides = list(args.set or [])
-    if args.loop:
-        overrides.append(f"loop.enabled={'true' if args.loop == 'on' else 'false'}")
-    if args.device:
-        overrides.append(f"device={args.device}")
-    metrics = replay_record(args.record, args.out, config=args.config, overrides=overrides, progress=not args.quiet,
-                            overwrite=args.overwrite)
+    metrics = replay_record(args.record, args.out, config=args.config, overrides=overrides_from_args(args),
+                            progress=not args.quiet, overwrite=args.overwrite)
     print_summary(metrics, args.out)
     return 0
 

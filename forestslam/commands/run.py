@@ -25,25 +25,31 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
                    help="skip unreadable (corrupt) bag chunks and count the frames lost, instead of stopping")
 
 
-def config_from_args(args: argparse.Namespace):
-    from forestslam.config import load_config
-
+def overrides_from_args(args: argparse.Namespace) -> list[str]:
+    """--set, then the config keys of the shortcut flags the command has (run: all of them,
+    replay: --loop and --device)."""
     overrides = list(args.set or [])
-    if args.features:
+    if getattr(args, "features", None):
         overrides.append(f"features.name={args.features}")
-    if args.mode:
+    if getattr(args, "mode", None):
         overrides.append(f"mode={args.mode}")
-    if args.loop:
+    if getattr(args, "loop", None):
         overrides.append(f"loop.enabled={'true' if args.loop == 'on' else 'false'}")
-    if args.blur is not None:
+    if getattr(args, "blur", None) is not None:
         overrides.append(f"degradation.blur_kernel={args.blur}")
-    if args.max_frames is not None:
+    if getattr(args, "max_frames", None) is not None:
         overrides.append(f"dataset.max_frames={args.max_frames}")
-    if args.device:
+    if getattr(args, "device", None):
         overrides.append(f"device={args.device}")
     if getattr(args, "skip_corrupt", False):
         overrides.append("dataset.skip_corrupt=true")
-    return load_config(args.config, overrides)
+    return overrides
+
+
+def config_from_args(args: argparse.Namespace):
+    from forestslam.config import load_config
+
+    return load_config(args.config, overrides_from_args(args))
 
 
 def _fmt(v: Any, nd: int = 3) -> str:
