@@ -15,9 +15,8 @@ class BackendConfig(BaseModel):
     window_size: int = Field(10, ge=2)          # local BA: last N keyframes
     # stereo observation noise (px), near the anchored observations' errors: best BA on loop800 (docs/experiments.md)
     pixel_sigma: float = Field(0.25, gt=0)
-    # Row blur smears disparities at depth edges (a path too short under blur): a keyframe reading blur K along
-    # the rows gets uR sigma hypot(pixel_sigma, blur_disparity_sigma * (K - sharp_blur_px)) (docs/experiments.md)
-    blur_disparity_sigma: float = Field(0.4, ge=0)   # px per px of blur; 0 = off (the sharp-image model everywhere)
+    # uR sigma hypot(pixel_sigma, blur_disparity_sigma (K - sharp_blur_px)) at K px of row blur: smeared disparities
+    blur_disparity_sigma: float = Field(0.4, ge=0)   # shortened the path under blur; 0 = off (docs/experiments.md)
     sharp_blur_px: float = Field(2.0, ge=0)          # sharp forest images read up to this along the rows
     # the uR sigma at most: looser, heavy blur (K = 20) leaves BA too few disparities to hold the scale (docs/experiments.md)
     blur_disparity_max_sigma_px: float | None = Field(0.5, gt=0)    # None = no cap
@@ -28,13 +27,10 @@ class BackendConfig(BaseModel):
     use_mono_observations: bool = True          # a re-observation without a stereo match -> projection factor
     min_observations_between: int = 20          # fewer shared landmarks -> add an odometry between factor
     odometry_sigma_rot_deg: float = Field(1.0, gt=0)
-    # The guard acting: "guard" gives a keyframe link on which local BA leaves the front end's relative motion
-    # beyond its uncertainty (chi2 > GUARD_CHI2) a between factor with that uncertainty (pose_information, times
-    # odometry_information_scale: the information leaves out correlated errors) and runs local BA again;
-    # "all" gives every link one; "off" only reports (docs/experiments.md)
-    odometry_factors: Literal["off", "guard", "all"] = "off"
-    odometry_information_scale: float = Field(0.25, gt=0)
     odometry_sigma_trans_m: float = Field(0.05, gt=0)
+    # "guard": links BA leaves beyond the front end's uncertainty get a between factor with it; off: costs sharp runs
+    odometry_factors: Literal["off", "guard", "all"] = "off"   # 13-43 % ATE (docs/experiments.md "Heavy blur")
+    odometry_information_scale: float = Field(0.25, gt=0)     # pose_information is about twice too confident
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
     # LM stops below this relative error decrease; 1e-3 halves the cost but costs BA accuracy on loop2000
     local_ba_relative_tol: float = Field(1e-5, gt=0)

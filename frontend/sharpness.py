@@ -8,7 +8,8 @@ lambda_min being the blur direction. BLUR_SCALE_PX is fitted on synthetic forest
 line blur K = 0, 4, 10, 20, docs/experiments.md "Bundle adjustment under motion blur"); a sharp
 forest image reads 0 to 4 px, nearly vertical (trunks give more horizontal than vertical gradient).
 The reading depends on the texture's spectrum (an isotropic random texture reads K = 20 as 32):
-it ranks frames by blur, it does not measure a kernel. The estimate stands for one frame pair: blur comes from the exposure, which both cameras share.
+it ranks frames by blur, it does not measure a kernel. The estimate stands for one frame pair:
+blur comes from the exposure, which both cameras share.
 """
 
 from __future__ import annotations
