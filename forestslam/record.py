@@ -7,6 +7,7 @@ pickles), 16-bit PNG disparities, PNG images and one `header.json`:
 
     header.json                  format, version, config, calibration, sequence, its statistics
                                  (unpaired frames, stamp gaps), the tracker's statistics, keyframe table
+                                 (with each keyframe's blur estimate, frontend.sharpness)
     frames/<field>.npy           one row per tracked frame (FrameResult without images)
     gt/stamps.npy, gt/poses.npy  ground truth of the left camera, when the sequence has one
     kf/<id>/<field>.npy          one Keyframe: T_w_c, T_prev_c, keypoints, descriptors, scores,
