@@ -163,6 +163,8 @@ class EvalConfig(_Strict):
     gt_mesh: str | None = None
     T_gt_world: list[list[float]] | None = None
     revisit_max_dist_m: float = 3.0
+    # the BA-only trajectory (BA without loops) needs a second back end, as costly as the first: opt-in
+    compare_ba: bool = False
     revisit_max_angle_deg: float = 30.0
 
 

@@ -363,7 +363,8 @@ def build_stages(cfg: Config, fe, camera, lidar: tuple[np.ndarray | None, str | 
         if cfg.loop.enabled:
             from loop.closer import LoopCloser
 
-            st.ba_only = Backend(cfg.backend, camera)
+            if cfg.eval.compare_ba:
+                st.ba_only = Backend(cfg.backend, camera)
             st.loop_closing = LoopCloser(cfg.loop, fe, camera)
     if stereo_mode and cfg.mapping.enabled and cfg.mapping.source in ("stereo", "both"):
         from mapping.stage import MapFusion
@@ -471,7 +472,7 @@ def _final_trajectories(st: Stages, state: RunState, T_rect_left: np.ndarray
     trajectories["odometry"] = Trajectory(stamps, np.stack([f.T_w_c for f in state.frames]), "left_camera")
     kf_poses_by_name: dict[str, dict[int, np.ndarray]] = {"odometry": dict(state.kf_odometry)}
     use_loop = st.loop_closing is not None
-    for name, be in (("ba", st.ba_only if use_loop else st.local_mapping),
+    for name, be in (("ba", st.ba_only if use_loop else st.local_mapping),  # ba_only: None unless eval.compare_ba
                      ("slam", st.local_mapping if use_loop else None)):
         if be is None:
             continue

@@ -28,9 +28,11 @@ def tiny_bag(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run(tiny_bag, tmp_path_factory):
-    """The tiny run, which also records its front end's output (`run --record`) beside its folder."""
+    """The tiny run, which also records its front end's output (`run --record`) beside its folder,
+    with the BA-only comparison (`--compare ba`)."""
     out = tmp_path_factory.mktemp("run")
-    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800",
+                                                      "eval.compare_ba=true"])
     metrics = run_sequence(cfg, tiny_bag, out, progress=False, record=out.parent / "tiny.record.npz", overwrite=True)
     return out, metrics
 
@@ -103,6 +105,20 @@ def test_replay_of_the_record_gives_the_recording_runs_results(run, tmp_path):
         assert (tmp_path / "replay" / name).read_bytes() == (out / name).read_bytes(), name
     assert _without_timings(replayed) == _without_timings(metrics)
     assert replayed["frames"] == 36 and replayed["keyframes"] == metrics["keyframes"]
+
+
+def test_ba_only_comparison_is_opt_in_and_leaves_the_slam_result_alone(run, tmp_path):
+    from forestslam.pipeline import replay_record
+
+    out, metrics = run
+    m = replay_record(out.parent / "tiny.record.npz", tmp_path / "plain", overrides=["eval.compare_ba=false",
+                                                                                     "mapping.enabled=false"],
+                      progress=False)
+    assert set(m["trajectories"]) == {"odometry", "slam"} and "backend_ba_only" not in m
+    assert not (tmp_path / "plain" / "trajectory_ba.tum").exists()
+    for name in ("trajectory_slam.tum", "trajectory_optimised.tum"):     # the second back end is independent
+        assert (tmp_path / "plain" / name).read_bytes() == (out / name).read_bytes(), name
+    assert "run with --compare ba" in (tmp_path / "plain" / "report.html").read_text()
 
 
 def test_replay_changes_only_the_later_stages(run, tmp_path):

@@ -125,10 +125,12 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--blur must be a comma list of integers, got {args.blur!r}") from None
     if any(k < 0 for k in blurs):
         raise UserError(f"--blur kernel sizes must be >= 0, got {blurs}")
-    base = load_config(args.config, args.set).model_dump(mode="json")
     trajectories = _split(args.trajectory, "trajectory")
     if unknown := [t for t in trajectories if t not in ("odometry", "ba", "slam")]:
         raise UserError(f"--trajectory: unknown {', '.join(unknown)} (choose from odometry, ba, slam)")
+    # a BA-only row needs the second back end of every run
+    base = load_config(args.config, list(args.set) + (["eval.compare_ba=true"] if "ba" in trajectories else [])
+                       ).model_dump(mode="json")
     worst = max(blurs)
     peers = peers_available(args.no_peers)      # ORB-SLAM3 once per (bag, K), beside the first features' run
     check_output_folder(args.out, args.overwrite)

@@ -35,6 +35,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a later stage's config key, e.g. --set backend.window_size=15 (repeatable)")
     p.add_argument("--loop", choices=["on", "off"], help="loop closing (off: odometry + BA only)")
+    p.add_argument("--compare", choices=["ba"],
+                   help="ba: also the BA-only trajectory (a second back end without loops; doubles the back end's cost)")
     p.add_argument("--device", help="auto | cpu | cuda (the loop verification's matcher)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)

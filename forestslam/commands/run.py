@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from forestslam.errors import UserError
-from forestslam.reporting.tables import markdown_table
+from forestslam.reporting.tables import ba_only_note, markdown_table
 
 
 def add_common_run_args(p: argparse.ArgumentParser) -> None:
@@ -21,13 +21,15 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", type=Path, help="calibration YAML, ours or a Kalibr camchain (default: config, or <bag>.calib.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set features.max_keypoints=2048 (repeatable)")
+    p.add_argument("--compare", choices=["ba"],
+                   help="ba: also the BA-only trajectory (a second back end without loops; doubles the back end's cost)")
     p.add_argument("--skip-corrupt", action="store_true",
                    help="skip unreadable (corrupt) bag chunks and count the frames lost, instead of stopping")
 
 
 def overrides_from_args(args: argparse.Namespace) -> list[str]:
     """--set, then the config keys of the shortcut flags the command has (run: all of them,
-    replay: --loop and --device)."""
+    replay: --loop, --compare and --device)."""
     overrides = list(args.set or [])
     if getattr(args, "features", None):
         overrides.append(f"features.name={args.features}")
@@ -43,6 +45,8 @@ def overrides_from_args(args: argparse.Namespace) -> list[str]:
         overrides.append(f"device={args.device}")
     if getattr(args, "skip_corrupt", False):
         overrides.append("dataset.skip_corrupt=true")
+    if getattr(args, "compare", None) == "ba":
+        overrides.append("eval.compare_ba=true")
     return overrides
 
 
@@ -85,6 +89,8 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
     if "rpe_segment_m" in metrics:
         print(f"RPE segment: {metrics['rpe_segment_m']:g} m")
         print(summary_table(metrics))
+        if note := ba_only_note(metrics.get("trajectories")):
+            print(note)
     else:
         print("(no ground truth in this sequence: trajectories not evaluated)")
     lp = metrics.get("loop")

@@ -20,6 +20,7 @@ from typing import Any, Mapping
 
 from forestslam.evaluation.trajectory import table_cells
 from forestslam.reporting.plots import PLOT_FILES
+from forestslam.reporting.tables import ba_only_note
 from frontend.io import write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -189,6 +190,7 @@ def build_report_html(run_dir: str | Path) -> str:
         parts.append('<ul class="notes">' + "".join(f"<li>{_e(p)}</li>" for p in problems) + "</ul>")
     parts += [
         "<h2>Trajectory metrics</h2>", _metrics_section(metrics.get("trajectories")),
+        *([f'<p class="muted">{_e(n)}</p>'] if (n := ba_only_note(metrics.get("trajectories"))) else []),
         "<h2>Run</h2>", _kv_table(summary),
         "<h2>Pictures</h2>", f"<div>{figs}</div>",
     ]

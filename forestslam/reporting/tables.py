@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
+
+
+def ba_only_note(trajectories: Mapping[str, Any] | None) -> str | None:
+    """The line that says why a loop-closing run has no BA-only row (eval.compare_ba off)."""
+    t = trajectories or {}
+    if "slam" in t and "ba" not in t:
+        return "BA only (local BA without loop closures) not computed: run with --compare ba for it"
+    return None
 
 
 def markdown_table(headers: Sequence[Any], rows: Sequence[Sequence[Any]]) -> str:
