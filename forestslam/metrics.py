@@ -28,13 +28,18 @@ class LocalBAFirstLast:
 class RunTimings:
     """Timing summaries ({n, median, p95, mean, max}, ms) per timed step, and the run's total."""
 
-    steps: dict[str, dict[str, Any]]          # e.g. "track_ms", "local_ba_total_ms", "mapping_ms"
+    steps: dict[str, dict[str, Any]]          # e.g. "track_ms", "local_ba_total_ms", "map_fusion_ms"
     total_s: float
     fps: float                                # tracked frames per second of the whole run
     local_ba_first_last: LocalBAFirstLast | None = None
+    # from the first frame to the fused map (tracking, local BA, loops, the final optimisation,
+    # map fusion): what a user without ground truth waits for; the rest is evaluation and outputs
+    slam_s: float | None = None
+    slam_fps: float | None = None
 
     @classmethod
-    def from_samples(cls, samples: dict[str, list[float]], n_frames: int, total_s: float) -> "RunTimings":
+    def from_samples(cls, samples: dict[str, list[float]], n_frames: int, total_s: float,
+                     slam_s: float | None = None) -> "RunTimings":
         """The summaries of every step's samples (ms); the first and last 100 keyframes' local BA
         (halves of shorter runs)."""
         first_last = None
@@ -42,7 +47,8 @@ class RunTimings:
         if ba_ms:
             n = min(100, max(1, len(ba_ms) // 2))
             first_last = LocalBAFirstLast(n, float(np.median(ba_ms[:n])), float(np.median(ba_ms[-n:])))
-        return cls({k: summary(v) for k, v in samples.items()}, total_s, n_frames / max(total_s, 1e-9), first_last)
+        return cls({k: summary(v) for k, v in samples.items()}, total_s, n_frames / max(total_s, 1e-9), first_last,
+                   slam_s, None if slam_s is None else n_frames / max(slam_s, 1e-9))
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self.steps)
@@ -50,6 +56,9 @@ class RunTimings:
             out["local_ba_first_last"] = dict(self.local_ba_first_last.__dict__)
         out["total_s"] = self.total_s
         out["fps"] = self.fps
+        if self.slam_s is not None:
+            out["slam_s"] = self.slam_s
+            out["slam_fps"] = self.slam_fps
         return out
 
 

@@ -692,19 +692,25 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
     cam_traj, kf_poses_by_name = _final_trajectories(st, state, inv_T(T_left_rect))
     best = outputs.write_trajectories(out, cam_traj, inputs.sequence_path.name, cfg.features.name, cfg.mode)
     metrics = _stage_metrics(cfg, inputs, st, state, best, out)
-    if gt is not None:
-        _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
+    fused = None
     if st.map_fusion is not None or st.lidar_map is not None:
         t0 = time.perf_counter()
         fused = _fuse_maps(cfg, st, inputs.seq, best, kf_poses_by_name, cam_traj)
+        state.time("map_fusion_ms", (time.perf_counter() - t0) * 1e3)
+    slam_s = time.perf_counter() - t_start          # the SLAM result is complete: evaluation and outputs follow
+    if gt is not None:
+        _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
+    if fused is not None:
+        t0 = time.perf_counter()
         metrics.map = outputs.write_maps(cfg, fused.maps, {**kf_poses_by_name, **fused.keyframe_poses}, best,
                                          out, inputs.sequence_path, {**cam_traj, **fused.trajectories}, gt, camera,
                                          max_range=_map_range(cfg, st, camera))
         metrics.map.update(fused.info)
-        state.time("mapping_ms", (time.perf_counter() - t0) * 1e3)
+        state.time("map_output_ms", (time.perf_counter() - t0) * 1e3)   # PLYs, slam.bag, picture, map evaluation
     if st.map_skipped:
         metrics.map = {"skipped": st.map_skipped}
-    metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start)
+    metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start,
+                                              slam_s)
     metrics.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)

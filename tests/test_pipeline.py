@@ -48,6 +48,8 @@ def test_run_writes_every_output(run):
     assert on_disk["frames"] == metrics["frames"] == 36
     assert metrics["keyframes"] >= 2
     assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
+    t = metrics["timings"]       # the SLAM result (to the fused map) comes before evaluation and outputs
+    assert 0 < t["slam_s"] < t["total_s"] and t["slam_fps"] > t["fps"] and t["map_fusion_ms"]["n"] == 1
 
 
 def test_local_ba_is_written_per_keyframe(run):

@@ -2,7 +2,11 @@
 """Speed and accuracy of the whole pipeline in one table: for each front end and image scale,
 `forest-slam run` (loop closing and mapping on) on a rendered forest sequence, then frames/s,
 the real-time factor (frames/s over the camera rate), per-stage milliseconds (median / p95),
-peak memory and the ATE of every trajectory.
+peak memory and the ATE of every trajectory. SLAM frames/s (and the real-time factor) count
+from the first frame to the fused map: tracking, local BA, loop closing, the final optimisation
+and map fusion; whole-run frames/s also count what follows (evaluation against the ground truth,
+the map's comparison with the scan, plots, the report). The BA-only trajectory is computed only
+with --set eval.compare_ba=true (it runs a second back end).
 
     .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
     .venv/bin/python tools/bench_pipeline.py --features orb+bf aliked+lightglue --scales 0.5 1.0
@@ -29,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = [("track_ms", "track"), ("frontend_flow_ms", "flow"), ("frontend_extract_ms", "extract"),
           ("frontend_match_ms", "match"), ("frontend_depth_ms", "depth"), ("local_ba_total_ms", "local BA"),
-          ("loop_total_ms", "loop"), ("map_insert_ms", "map insert")]
+          ("loop_total_ms", "loop"), ("map_insert_ms", "map insert"), ("map_fusion_ms", "map fusion")]
 
 
 def forest_slam() -> list[str]:
@@ -101,7 +105,8 @@ def run_one(bag: Path, out: Path, features: str, overrides: list[str]) -> tuple[
 def row(name: str, features: str, m: dict, wall: float, fps_camera: float) -> dict:
     t = m.get("timings", {})
     r = {"sequence": name, "features": features, "frames": m.get("frames"), "keyframes": m.get("keyframes"),
-         "fps": t.get("fps"), "rt_factor": (t.get("fps") or 0.0) / fps_camera, "wall_s": wall,
+         "slam_fps": t.get("slam_fps"), "rt_factor": (t.get("slam_fps") or 0.0) / fps_camera,
+         "fps": t.get("fps"), "wall_s": wall,
          "peak_rss_mb": m.get("peak_rss_mb")}
     for key, label in STAGES:
         s = t.get(key) or {}
@@ -122,14 +127,15 @@ def fmt(v, nd=1) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "fps", "rt_factor"] + \
+    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "slam_fps", "rt_factor", "fps"] + \
         [s for _, s in STAGES] + \
         ["peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
-    head = ["sequence", "condition", "seed", "features", "frames", "kf", "frames/s", "x real time"] + \
+    head = ["sequence", "condition", "seed", "features", "frames", "kf", "SLAM frames/s", "x real time",
+            "whole run frames/s"] + \
         [f"{s} ms (med/p95)" for _, s in STAGES] + ["peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
     from forestslam.reporting.tables import markdown_table
 
-    nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "rt_factor") else 0) for c in cols}
+    nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "slam_fps", "rt_factor") else 0) for c in cols}
     return markdown_table(head, [[fmt(r.get(c), nd[c]) for c in cols] for r in rows])
 
 
@@ -160,7 +166,8 @@ def main() -> int:
             out = args.out / f"{name}-{features}"
             m, wall = run_one(bag, out, features, args.set)
             rows.append({**row(name, features, m, wall, fps_camera), "condition": condition, "seed": seed})
-            print(f"{name} {features}: {rows[-1]['fps']:.2f} frames/s, ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
+            print(f"{name} {features}: {fmt(rows[-1]['slam_fps'], 2)} frames/s to the map "
+                  f"({rows[-1]['fps']:.2f} for the whole run), ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
                   file=sys.stderr)
     print(table(rows))
     if args.conditions:
