@@ -172,6 +172,8 @@ class Config(_Strict):
     name: str = "forest-slam"
     mode: Literal["stereo", "mono"] = "stereo"
     device: str = "auto"
+    # Tracking in its own process ahead of the other stages: the same results, sooner; false: one process
+    concurrent: bool = True
     calibration: CalibrationConfig | None = None
     dataset: DatasetConfig = Field(default_factory=DatasetConfig)
     features: FeaturesConfig = Field(default_factory=FeaturesConfig)

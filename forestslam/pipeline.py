@@ -83,6 +83,7 @@ class RunState:
     kf_odometry: dict[int, np.ndarray] = field(default_factory=dict)
     timings: dict[str, list[float]] = field(default_factory=dict)
     loops: list[dict[str, Any]] = field(default_factory=list)
+    tracking_rss_mb: float = 0.0            # peak memory of the tracking process (concurrent runs)
 
     def time(self, key: str, ms: float) -> None:
         self.timings.setdefault(key, []).append(ms)
@@ -426,30 +427,24 @@ def _close_loops(st: Stages, kf: Keyframe, state: RunState) -> None:
         state.time("global_opt_ms", (time.perf_counter() - t0) * 1e3)
 
 
-def _track_sequence(cfg: Config, seq, st: Stages, state: RunState, progress: bool, recorder=None,
+def _track_sequence(seq, st: Stages, state: RunState, frames, progress: bool, recorder=None,
                     writer: RecordWriter | None = None) -> None:
-    """Every frame through Tracking; every keyframe through the other stages (and both, when
-    asked, into the Rerun recording; keyframes into the record)."""
-    from frontend.degrade import apply_degradation
-
-    calib = seq.calibration
+    """Every frame's Tracking result (`frames`: `Tracked` in order, from this process or the
+    tracking process) on; every keyframe through the other stages (and both, when asked, into the
+    Rerun recording; keyframes into the record)."""
     bar = tqdm(total=len(seq), desc="forest-slam", unit="frame", disable=not progress, dynamic_ncols=True)
-    for frame in seq:
-        t0 = time.perf_counter()
-        frame = calib.rectify(apply_degradation(frame, cfg.degradation))
-        state.time("rectify_ms", (time.perf_counter() - t0) * 1e3)
-        t0 = time.perf_counter()
-        res: FrameResult | None = st.tracking.track(frame)
+    for t in frames:
+        state.time("rectify_ms", t.rectify_ms)
+        res: FrameResult | None = t.result
         if res is None:  # skipped by odometry.frame_interval (the original system's fixed interval)
             bar.update(1)
             continue
-        state.time("track_ms", (time.perf_counter() - t0) * 1e3)
+        state.time("track_ms", t.track_ms)
         for k, v in res.timings_ms.items():
             state.time(f"frontend_{k}_ms", v)
         state.frames.append(FrameRecord.from_result(res))
         if recorder is not None:
-            recorder.log_frame(res, frame, {"rectify": state.timings["rectify_ms"][-1],
-                                            "track": state.timings["track_ms"][-1]})
+            recorder.log_frame(res, t.frame, {"rectify": t.rectify_ms, "track": t.track_ms})
         if res.keyframe is not None:
             if writer is not None:
                 writer.add_keyframe(res.keyframe)
@@ -625,7 +620,10 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
              camera.height, cfg.features.name, cfg.mode)
     _log_stamp_gaps(seq, cfg)
-    st = build_stages(cfg, fe, camera, lidar_request(cfg, seq))
+    # Tracking in a process of its own (forestslam.tracking_process), except where it would gain
+    # nothing (monocular: no later stage to overlap) or must see the images (the Rerun recording)
+    concurrent = cfg.concurrent and cfg.mode == "stereo" and rerun is None
+    st = build_stages(cfg, fe, camera, lidar_request(cfg, seq), tracking=not concurrent)
     recorder = None
     if rerun is not None:
         from forestslam.reporting.rerun import RerunRecorder
@@ -634,14 +632,28 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
     state = RunState()
     writer = None if record is None else RecordWriter(record, cfg.loop.store_float16)
     try:
-        _track_sequence(cfg, seq, st, state, progress, recorder, writer)
+        if concurrent:
+            from forestslam.tracking_process import TrackingProcess
+
+            log.info("Tracking runs in its own process, ahead of the other stages (concurrent: false for one "
+                     "process)")
+            with TrackingProcess(cfg, bag, calib) as tp:
+                _track_sequence(seq, st, state, tp, progress, recorder, writer)
+            tracking_stats = dict(tp.summary.stats)
+            seq.stats.update(tp.summary.sequence_stats)
+            seq.metadata.update(tp.summary.sequence_metadata)
+            state.tracking_rss_mb = tp.summary.peak_rss_mb
+        else:
+            from forestslam.tracking_process import track_frames
+
+            _track_sequence(seq, st, state, track_frames(cfg, seq, st.tracking), progress, recorder, writer)
+            tracking_stats = dict(getattr(st.tracking, "stats", {}))
         if not state.frames:
             raise UserError(f"{bag}: no frames were read (check dataset.start/end/max_frames)")
-        check_tracking_health(dict(getattr(st.tracking, "stats", {})), len(state.frames),
-                              sum(1 for f in state.frames if not f.ok), cfg, bag)
+        check_tracking_health(tracking_stats, len(state.frames), sum(1 for f in state.frames if not f.ok), cfg, bag)
         inputs = RunInputs(str(bag), bag.absolute(), camera, calib.T_left_rectleft, seq.ground_truth,
                            dict(getattr(seq, "stats", {})), list(getattr(seq, "stamp_gaps", [])),
-                           dict(getattr(st.tracking, "stats", {})), seq)
+                           tracking_stats, seq)
         if writer is not None:
             path = writer.close(_record_header(cfg, calib, inputs), state.frames, seq.ground_truth)
             log.info("record of the front end's output written: %s (%.1f MB)", path, path.stat().st_size / 1e6)
@@ -711,7 +723,8 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
         metrics.map = {"skipped": st.map_skipped}
     metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start,
                                               slam_s)
-    metrics.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    # with the tracking process, the sum of both processes' peaks (an upper bound of the run's)
+    metrics.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + state.tracking_rss_mb
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)
     outputs.write_plots(out, cam_traj, gt, [(lp["i"], lp["j"]) for lp in state.loops], state.kf_frame_index,

@@ -52,6 +52,27 @@ def test_run_writes_every_output(run):
     assert 0 < t["slam_s"] < t["total_s"] and t["slam_fps"] > t["fps"] and t["map_fusion_ms"]["n"] == 1
 
 
+def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run, tiny_bag, tmp_path):
+    # the default run tracks in a process of its own; --sequential runs every stage in this one
+    out, metrics = run
+    assert "Tracking runs in its own process" in (out / "run.log").read_text()
+    assert "frame 0: initialised" in (out / "run.log").read_text()        # the tracker's log reaches run.log
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800",
+                                                      "eval.compare_ba=true", "concurrent=false"])
+    seq_metrics = run_sequence(cfg, tiny_bag, tmp_path / "seq", progress=False)
+    for name in ("trajectory_odometry.tum", "trajectory_ba.tum", "trajectory_slam.tum", "map.ply",
+                 "loop_diagnostics.json"):
+        assert (tmp_path / "seq" / name).read_bytes() == (out / name).read_bytes(), name
+
+    def local_ba(folder):                 # local_ba.csv without its time columns
+        rows = [ln.split(",") for ln in (folder / "local_ba.csv").read_text().splitlines()]
+        keep = [i for i, c in enumerate(rows[0]) if not c.endswith("_ms")]
+        return [[r[i] for i in keep] for r in rows]
+
+    assert local_ba(tmp_path / "seq") == local_ba(out)
+    assert _without_timings(seq_metrics) == _without_timings(metrics)
+
+
 def test_local_ba_is_written_per_keyframe(run):
     out, metrics = run
     lines = (out / "local_ba.csv").read_text().splitlines()

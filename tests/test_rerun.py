@@ -18,7 +18,7 @@ def recorded(tmp_path_factory):
                      still_s=0.2, map_spacing=0.1, map_radius=8.0)
     rrd = d / "run" / "run.rrd"          # inside --out: written into the run's temporary folder, moved with it
     rc = main(["run", "--bag", str(res["bag"]), "--out", str(d / "run"), "--features", "orb+bf", "--rerun", str(rrd),
-               "--set", "mapping.bag_format=mcap", "--quiet"])
+               "--set", "mapping.bag_format=mcap", "--compare", "ba", "--quiet"])
     assert rc == 0
     return d, rrd
 

@@ -23,6 +23,9 @@ def add_common_run_args(p: argparse.ArgumentParser) -> None:
                    help="override a config key, e.g. --set features.max_keypoints=2048 (repeatable)")
     p.add_argument("--compare", choices=["ba"],
                    help="ba: also the BA-only trajectory (a second back end without loops; doubles the back end's cost)")
+    p.add_argument("--sequential", action="store_true",
+                   help="all stages in one process, in order (default: Tracking in its own process ahead of the "
+                        "others; the same results)")
     p.add_argument("--skip-corrupt", action="store_true",
                    help="skip unreadable (corrupt) bag chunks and count the frames lost, instead of stopping")
 
@@ -45,6 +48,8 @@ def overrides_from_args(args: argparse.Namespace) -> list[str]:
         overrides.append(f"device={args.device}")
     if getattr(args, "skip_corrupt", False):
         overrides.append("dataset.skip_corrupt=true")
+    if getattr(args, "sequential", False):
+        overrides.append("concurrent=false")
     if getattr(args, "compare", None) == "ba":
         overrides.append("eval.compare_ba=true")
     return overrides

@@ -1,0 +1,150 @@
+"""Tracking in a process of its own, ahead of the other stages (ORB-SLAM3's Tracking thread).
+
+Tracking's output flows one way: every FrameResult, with its Keyframe packet when it makes one,
+goes to LocalMapping, LoopClosing and MapFusion, and nothing comes back (the tracker chains its
+own odometry). So the stages can run side by side and give exactly the numbers of the sequential
+order, only sooner: while the back end optimises one keyframe's window, the tracker already
+follows the next frames. A thread would not do: GTSAM keeps Python's GIL for a whole
+optimisation, which would stall tracking (about half a second for a final BA). The tracker's
+process reads the sequence itself, rectifies, degrades and tracks, and sends its results through
+a bounded queue (a slow back end holds tracking back instead of filling memory); its log
+records go to the run's log through the same queue. Errors in it (a corrupt bag) are raised
+again in the run's process, as they were.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import queue
+import resource
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+log = logging.getLogger(__name__)
+
+QUEUE_FRAMES = 16        # results in flight: keyframes carry both images and a disparity (~1.5 MB at 480x300)
+
+
+@dataclass
+class Tracked:
+    """One frame through Tracking: its result (None: skipped by odometry.frame_interval), the
+    rectification and tracking milliseconds, and the frame itself when tracked here."""
+
+    result: Any
+    rectify_ms: float
+    track_ms: float
+    frame: Any = None
+
+
+@dataclass
+class TrackingSummary:
+    """What the tracking process reports at its end."""
+
+    stats: dict[str, int] = field(default_factory=dict)          # the tracker's counters
+    sequence_stats: dict[str, Any] = field(default_factory=dict)
+    sequence_metadata: dict[str, Any] = field(default_factory=dict)
+    peak_rss_mb: float = 0.0
+
+
+def track_frames(cfg, seq, tracker) -> Iterator[Tracked]:
+    """Rectify (and degrade, for ablations) and track every frame of `seq`, in this process."""
+    from frontend.degrade import apply_degradation
+
+    calib = seq.calibration
+    for frame in seq:
+        t0 = time.perf_counter()
+        frame = calib.rectify(apply_degradation(frame, cfg.degradation))
+        t1 = time.perf_counter()
+        res = tracker.track(frame)
+        yield Tracked(res, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3, frame)
+
+
+class _ToQueue(logging.Handler):
+    def __init__(self, q) -> None:
+        super().__init__()
+        self.q = q
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            record.msg = record.getMessage()
+            record.args = None
+            record.exc_info = None
+            self.q.put(("log", record))
+        except Exception:       # pragma: no cover - a record that cannot be sent is dropped
+            pass
+
+
+def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q) -> None:
+    root = logging.getLogger()
+    root.handlers[:] = [_ToQueue(q)]
+    root.setLevel(log_level)
+    try:
+        from forestslam.config import config_from_dict
+        from forestslam.datasets.sequence import open_sequence
+        from forestslam.pipeline import _make_frontend
+        from frontend.tracker import Tracker
+
+        cfg = config_from_dict(cfg_dict)
+        seq = open_sequence(Path(bag), cfg.dataset, calibration=calibration)
+        tracker = Tracker(_make_frontend(cfg), seq.calibration.rectified_camera, cfg.stereo, cfg.odometry)
+        for t in track_frames(cfg, seq, tracker):
+            t.frame = None
+            if t.result is not None:
+                t.result.disparity = None          # a keyframe keeps its own for MapFusion
+            q.put(("frame", t))
+        q.put(("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata),
+                                      resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)))
+    except BaseException as e:        # noqa: BLE001 - everything goes back to the run's process
+        try:
+            q.put(("error", e, traceback.format_exc()))
+        except Exception:             # an exception that does not pickle: its text
+            q.put(("error", RuntimeError(f"{type(e).__name__}: {e}"), traceback.format_exc()))
+
+
+class TrackingProcess:
+    """Tracking of `bag` in a child process; iterate it for the `Tracked` frames in order, then
+    read `summary`. Use as a context manager: leaving it stops the child."""
+
+    def __init__(self, cfg, bag: Path, calibration) -> None:
+        ctx = mp.get_context("spawn")       # fork would copy torch's thread pools in an unknown state
+        self._q = ctx.Queue(maxsize=QUEUE_FRAMES)
+        self._proc = ctx.Process(target=_worker, name="forest-slam-tracking", daemon=True,
+                                 args=(cfg.model_dump(mode="json"), str(bag), calibration,
+                                       logging.getLogger().getEffectiveLevel(), self._q))
+        self.summary: TrackingSummary | None = None
+
+    def __enter__(self) -> "TrackingProcess":
+        self._proc.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join(timeout=10)
+        self._q.close()
+
+    def __iter__(self) -> Iterator[Tracked]:
+        while True:
+            try:
+                msg = self._q.get(timeout=1.0)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    raise RuntimeError(f"the tracking process ended without a result (exit code "
+                                       f"{self._proc.exitcode})") from None
+                continue
+            kind = msg[0]
+            if kind == "log":
+                record = msg[1]
+                logging.getLogger(record.name).handle(record)
+            elif kind == "frame":
+                yield msg[1]
+            elif kind == "end":
+                self.summary = msg[1]
+                return
+            else:                               # "error": raised here as it was raised there
+                log.debug("tracking process failed:\n%s", msg[2])
+                raise msg[1]
