@@ -9,11 +9,13 @@ The pipeline only connects the stages (DESIGN.md), each of which takes one packe
 At the end the back end's poses re-anchor every frame (`anchored_trajectory`), and the
 trajectories are evaluated against the ground truth. `run_sequence(record=FILE)` also writes
 Tracking's packets into a record (forestslam.record), from which `replay_record` runs every stage
-after Tracking again.
+after Tracking again. Tracking runs in a process of its own ahead of the other stages
+(forestslam.tracking_process; `concurrent: false` runs everything here, in order, with the same
+results).
 
 Every run computes, from the same front-end output, the odometry-only baseline (the original
-Forest SLAM system), the BA-only trajectory (a second back end that never sees loops) and, with
-loop closing on, the full SLAM trajectory.
+Forest SLAM system) and, with loop closing on, the full SLAM trajectory; with `eval.compare_ba`
+also the BA-only trajectory (a second back end that never sees loops).
 """
 
 from __future__ import annotations
