@@ -277,6 +277,7 @@ class Backend:
             "observations": self.tracks.n_observations,
             "removed_outliers": int(sum(s.n_removed for s in self.stats)),
             "culled_landmarks": int(sum(s.n_culled for s in self.stats)),
+            "dynamic_landmarks": int(sum(s.n_dynamic for s in self.stats)),
             "odometry_between_factors": len(self._betweens),
             "local_ba_failures": int(sum(not s.ok for s in self.stats)),
             "blurred_keyframes": self.models.n_blurred_keyframes,

@@ -6,6 +6,12 @@ After a robust (Huber) Levenberg-Marquardt pass, observations whose non-robust w
 exceeds the chi-square threshold (or that fall behind the camera) are removed and, when gross
 outliers were among them, LM runs again without them. Landmark culling follows in `cull_landmarks`.
 
+Dynamic landmarks (a swaying leaf, a moving shadow) are tested as a whole before that: a landmark
+seen by three or more keyframes whose summed whitened error over all its observations exceeds the
+chi-square quantile of its degrees of freedom (3 per stereo, 2 per monocular observation, less the
+3 of the point) disagrees with the window's rigid motion; it is removed with all its observations,
+and, like a gross outlier observation, makes LM run again without it (`backend.dynamic_landmarks`).
+
 Why LM on the window and not iSAM2 (tools/bench_backend.py measures both on a synthetic forward
 run, ~500 stereo observations per keyframe): on 150 keyframes iSAM2 over the whole map cost the
 same per keyframe and was as accurate, but on 300 keyframes it stopped with an indeterminant
@@ -22,6 +28,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
+from scipy.stats import chi2 as chi2_dist
 
 from backend.graph import L, X, Between, FactorModels, build_ba_problem, observation_chi2, run_lm
 from backend.tracks import Tracks
@@ -43,6 +51,7 @@ class LocalBAStats:
     n_new_landmarks: int = 0
     n_reobserved: int = 0               # this keyframe's observations of existing landmarks
     n_removed: int = 0                  # outlier observations removed
+    n_dynamic: int = 0                  # landmarks removed whole: their observations disagree with the rigid motion
     n_culled: int = 0                   # landmarks dropped
     between_added: int = 0              # odometry between factors added for poorly connected keyframes
     error_before: float = 0.0
@@ -57,6 +66,32 @@ def usable_landmark(tracks: Tracks, lm: int) -> bool:
     """A landmark enters BA once two keyframes observe it and at least one of them in stereo."""
     obs = tracks.observations(lm)
     return len(obs) >= 2 and any(o.is_stereo for o in obs.values())
+
+
+def dynamic_landmarks(obs: list[tuple[int, int]], chi2: np.ndarray, stereo: np.ndarray, p_value: float,
+                      min_observations: int = 3) -> list[int]:
+    """Landmarks whose observations (`obs` rows of (landmark, kf), non-robust `chi2`, `stereo`
+    flags) jointly disagree with the poses: summed chi2 above the (1 - p_value) quantile of
+    3 per stereo + 2 per monocular observation - 3 degrees of freedom. Where the window's
+    residuals are larger than the modelled noise (median chi2 above the chi-square median), the
+    chi2 are first divided by that ratio, so noisier images than the sigma assumes do not turn
+    static landmarks into dynamic ones; it never divides by less than 1. Observations behind the
+    camera (inf) are left to the per-observation test."""
+    if not len(obs):
+        return []
+    lms = np.fromiter((lm for lm, _ in obs), np.int64, len(obs))
+    finite = np.isfinite(chi2)
+    ratio = chi2[finite] / chi2_dist.median(np.where(stereo[finite], 3, 2))
+    if len(ratio):
+        chi2 = chi2 / max(1.0, float(np.median(ratio)))
+    ids, inv = np.unique(lms, return_inverse=True)
+    total = np.bincount(inv, weights=np.where(finite, chi2, 0.0), minlength=len(ids))
+    dof = np.bincount(inv, weights=np.where(finite, np.where(stereo, 3.0, 2.0), 0.0), minlength=len(ids)) - 3.0
+    count = np.bincount(inv, weights=finite.astype(float), minlength=len(ids))
+    test = (count >= min_observations) & (dof > 0)
+    bad = np.zeros(len(ids), bool)
+    bad[test] = total[test] > chi2_dist.isf(p_value, dof[test])
+    return [int(i) for i in ids[bad]]
 
 
 def move_with_anchor(tracks: Tracks, landmarks, old_poses: dict[int, np.ndarray],
@@ -136,15 +171,22 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
         points = {lm: tracks.point_w(lm) for lm in lms}
         chi2, stereo = observation_chi2(tracks, poses, points, prob.obs, models.camera, cfg.pixel_sigma,
                                         models.right_sigma)
-        bad = np.where(stereo, chi2 > cfg.chi2_threshold, chi2 > cfg.chi2_threshold_mono)
+        dynamic = set()
+        if cfg.dynamic_landmarks and pass_no == 0:
+            dynamic = set(dynamic_landmarks(prob.obs, chi2, stereo, cfg.dynamic_p_value))
+            for lm in dynamic:
+                tracks.remove_landmark(lm)
+            stats.n_dynamic += len(dynamic)
+        in_dynamic = np.array([lm in dynamic for lm, _ in prob.obs], bool)
+        bad = np.where(stereo, chi2 > cfg.chi2_threshold, chi2 > cfg.chi2_threshold_mono) & ~in_dynamic
         for r in np.flatnonzero(bad):
             lm, kf = prob.obs[r]
             tracks.remove_observation(lm, kf)
-        n_bad = int(bad.sum())
-        n_removed_total += n_bad
-        if pass_no == 1 or not np.any(chi2[bad] > (cfg.reoptimize_error_px / cfg.pixel_sigma) ** 2):
+        n_removed_total += int(bad.sum())
+        removed = bad | in_dynamic
+        if pass_no == 1 or not np.any(chi2[removed] > (cfg.reoptimize_error_px / cfg.pixel_sigma) ** 2):
             break
-        lms = [lm for lm in lms if usable_landmark(tracks, lm)]
+        lms = [lm for lm in lms if lm in tracks and usable_landmark(tracks, lm)]
     stats.n_removed = n_removed_total
     stats.optimize_ms = (time.perf_counter() - t0) * 1e3
     # landmarks that were not optimised (seen once so far) move with their anchor keyframe

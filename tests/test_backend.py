@@ -211,6 +211,47 @@ def test_a_second_lm_pass_follows_gross_outliers_not_the_noise_tail():
     assert sum(s.passes == 2 for s in stats) >= len(stats) // 2
 
 
+def test_swaying_landmarks_are_removed_whole_and_counted(monkeypatch):
+    # 15 % of the landmarks oscillate 10 cm about their place (leaves in the wind): the landmarks
+    # the dynamic test removes are nearly all moving ones, and a static scene loses (almost) none
+    import backend.local_ba as local_ba
+    from backend.tracks import Tracks
+
+    flagged: set[int] = set()
+    removed: list[int] = []
+    test = local_ba.dynamic_landmarks
+    remove = Tracks.remove_landmark
+    seq = None
+
+    def spy(*a, **k):
+        ids = test(*a, **k)
+        flagged.update(ids)
+        return ids
+
+    def remove_spy(self, lm):
+        if lm in flagged:
+            kf, o = next(iter(self.observations(lm).items()))
+            removed.append(int(seq.landmark_ids[kf][o.kp_index]))
+        remove(self, lm)
+
+    monkeypatch.setattr(local_ba, "dynamic_landmarks", spy)
+    monkeypatch.setattr(Tracks, "remove_landmark", remove_spy)
+    rng, poses, pts, fe = _scene(seed=3)
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.25, moving_fraction=0.15,
+                        moving_amplitude_m=0.1)
+    be, stats = _run(seq, global_opt=False)
+    n_dyn = sum(s.n_dynamic for s in stats)
+    assert n_dyn == len(removed) == be.metrics()["dynamic_landmarks"] >= 10
+    assert np.mean(seq.moving[removed]) >= 0.9
+    monkeypatch.undo()
+    rng, poses, pts, fe = _scene(seed=3)
+    static = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.25)
+    _, stats = _run(static, global_opt=False)
+    assert sum(s.n_dynamic for s in stats) <= 2
+    _, stats = _run(seq, BackendConfig(dynamic_landmarks=False), global_opt=False)
+    assert sum(s.n_dynamic for s in stats) == 0
+
+
 def test_monocular_reobservations_keep_tracks_alive():
     rng, poses, pts, fe = _scene(seed=2)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, mono_fraction=0.3)

@@ -3,8 +3,9 @@
 Known camera poses and landmarks give Keyframe packets as the front end would send them: left
 keypoints, stereo right positions and points, matches to the previous keyframe (true
 correspondences), front-end poses (truth or perturbed) and, on request, pixel noise, monocular
-keypoints (no stereo match) and gross outliers (random pixels on a correctly associated keypoint,
-i.e. a wrong measurement).
+keypoints (no stereo match), gross outliers (random pixels on a correctly associated keypoint,
+i.e. a wrong measurement) and moving landmarks (a swaying leaf: a point that oscillates about its
+place while it is tracked).
 """
 
 from __future__ import annotations
@@ -61,21 +62,30 @@ class SyntheticSequence:
     keyframes: list[Keyframe]
     landmark_ids: list[np.ndarray]      # per keyframe: true landmark of each keypoint
     outlier: list[np.ndarray]           # per keyframe: keypoint measurement is a gross outlier
+    moving: np.ndarray | None = None    # (M,) landmark oscillates (moving_fraction)
 
 
 def make_sequence(poses_true: list[np.ndarray], points_w: np.ndarray, camera: StereoCamera,
                   rng: np.random.Generator, poses_frontend: list[np.ndarray] | None = None,
                   pixel_noise: float = 0.0, mono_fraction: float = 0.0, outlier_fraction: float = 0.0,
-                  depth_range_m: tuple[float, float] = (0.5, 40.0)) -> SyntheticSequence:
+                  depth_range_m: tuple[float, float] = (0.5, 40.0), moving_fraction: float = 0.0,
+                  moving_amplitude_m: float = 0.1) -> SyntheticSequence:
     """Keyframe packets observing `points_w` from `poses_true`. `poses_frontend` (default: truth)
-    are the front-end T_w_c; T_prev_c is their relative pose."""
+    are the front-end T_w_c; T_prev_c is their relative pose. A `moving_fraction` of the
+    landmarks sways: at keyframe k it is displaced by amplitude * sin(phase + 1.3 k) along its own
+    random direction (a leaf at about 0.7 Hz seen by keyframes 0.3 s apart)."""
     fe = poses_true if poses_frontend is None else poses_frontend
+    moving = rng.random(len(points_w)) < moving_fraction
+    direction = rng.normal(size=points_w.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    phase = rng.uniform(0.0, 2 * np.pi, len(points_w))
     kfs: list[Keyframe] = []
     ids_all: list[np.ndarray] = []
     outl_all: list[np.ndarray] = []
     fb = camera.fx * camera.baseline
     for k, T in enumerate(poses_true):
-        p_c = transform_points(inv_T(T), points_w)
+        offset = (moving * moving_amplitude_m * np.sin(phase + 1.3 * k))[:, None] * direction
+        p_c = transform_points(inv_T(T), points_w + offset)
         z = p_c[:, 2]
         u, v, ur = project_stereo(camera, p_c)
         vis = ((z > depth_range_m[0]) & (z < depth_range_m[1]) & (u >= 0) & (u <= camera.width - 1)
@@ -112,7 +122,7 @@ def make_sequence(poses_true: list[np.ndarray], points_w: np.ndarray, camera: St
                             stereo=stereo, prev_kf_id=prev_id, matches_prev=matches, T_prev_c=T_prev_c))
         ids_all.append(ids)
         outl_all.append(outl)
-    return SyntheticSequence(camera, list(poses_true), points_w, kfs, ids_all, outl_all)
+    return SyntheticSequence(camera, list(poses_true), points_w, kfs, ids_all, outl_all, moving)
 
 
 def long_sequence(n_keyframes: int, rng: np.random.Generator, new_per_kf: int = 25, pixel_noise: float = 0.5,
