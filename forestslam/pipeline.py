@@ -20,6 +20,7 @@ also the BA-only trajectory (a second back end that never sees loops).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -151,17 +152,27 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     if record is not None:
         _check_record_path(Path(record), overwrite)
     lidar_request(cfg, seq)     # a LiDAR map asked for without its topic or extrinsic fails here
-    fe = _make_frontend(cfg)
-    if atomic:
-        check_output_folder(out, overwrite)
+    with contextlib.ExitStack() as stack:
+        tracking = None
+        # Tracking in a process of its own (forestslam.tracking_process), except where it would gain
+        # nothing (monocular: no later stage to overlap) or must show the images (the Rerun recording);
+        # started first, so that its imports and networks load while this process loads its own
+        if cfg.concurrent and cfg.mode == "stereo" and rerun is None:
+            from forestslam.tracking_process import TrackingProcess
 
-    def body(folder: Path) -> dict[str, Any]:
-        return _run(cfg, seq, fe, bag, folder, progress, _inside(rerun, out, folder), _inside(record, out, folder))
+            tracking = stack.enter_context(TrackingProcess(cfg, bag, seq.calibration))
+        fe = _make_frontend(cfg)
+        if atomic:
+            check_output_folder(out, overwrite)
 
-    if not atomic:
-        return _run_logged(cfg, out, out, body)
-    with output_folder(out, overwrite, "run") as tmp:
-        metrics = _run_logged(cfg, tmp, out, body)
+        def body(folder: Path) -> dict[str, Any]:
+            return _run(cfg, seq, fe, bag, folder, progress, _inside(rerun, out, folder), _inside(record, out, folder),
+                        tracking)
+
+        if not atomic:
+            return _run_logged(cfg, out, out, body)
+        with output_folder(out, overwrite, "run") as tmp:
+            metrics = _run_logged(cfg, tmp, out, body)
     log.info("run written: %s", out)
     return metrics
 
@@ -615,17 +626,16 @@ def _map_range(cfg: Config, st: Stages, camera) -> float:
     return max(r)
 
 
-def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None, record=None) -> dict[str, Any]:
+def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None, record=None,
+         tracking=None) -> dict[str, Any]:
+    """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here)."""
     t_start = time.perf_counter()
     calib = seq.calibration
     camera = calib.rectified_camera
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
              camera.height, cfg.features.name, cfg.mode)
     _log_stamp_gaps(seq, cfg)
-    # Tracking in a process of its own (forestslam.tracking_process), except where it would gain
-    # nothing (monocular: no later stage to overlap) or must see the images (the Rerun recording)
-    concurrent = cfg.concurrent and cfg.mode == "stereo" and rerun is None
-    st = build_stages(cfg, fe, camera, lidar_request(cfg, seq), tracking=not concurrent)
+    st = build_stages(cfg, fe, camera, lidar_request(cfg, seq), tracking=tracking is None)
     recorder = None
     if rerun is not None:
         from forestslam.reporting.rerun import RerunRecorder
@@ -634,17 +644,17 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
     state = RunState()
     writer = None if record is None else RecordWriter(record, cfg.loop.store_float16)
     try:
-        if concurrent:
-            from forestslam.tracking_process import TrackingProcess
+        if tracking is not None:
+            from forestslam.tracking_process import one_torch_thread
 
             log.info("Tracking runs in its own process, ahead of the other stages (concurrent: false for one "
                      "process)")
-            with TrackingProcess(cfg, bag, calib) as tp:
-                _track_sequence(seq, st, state, tp, progress, recorder, writer)
-            tracking_stats = dict(tp.summary.stats)
-            seq.stats.update(tp.summary.sequence_stats)
-            seq.metadata.update(tp.summary.sequence_metadata)
-            state.tracking_rss_mb = tp.summary.peak_rss_mb
+            with one_torch_thread():
+                _track_sequence(seq, st, state, tracking, progress, recorder, writer)
+            tracking_stats = dict(tracking.summary.stats)
+            seq.stats.update(tracking.summary.sequence_stats)
+            seq.metadata.update(tracking.summary.sequence_metadata)
+            state.tracking_rss_mb = tracking.summary.peak_rss_mb
         else:
             from forestslam.tracking_process import track_frames
 

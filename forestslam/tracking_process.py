@@ -14,10 +14,12 @@ again in the run's process, as they were.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import queue
 import resource
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -105,6 +107,22 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q) 
             q.put(("error", RuntimeError(f"{type(e).__name__}: {e}"), traceback.format_exc()))
 
 
+@contextlib.contextmanager
+def one_torch_thread():
+    """This process's torch on one thread meanwhile (when torch is loaded): the tracking process
+    has the cores for its networks, the loop closer's matcher here takes one."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
 class TrackingProcess:
     """Tracking of `bag` in a child process; iterate it for the `Tracked` frames in order, then
     read `summary`. Use as a context manager: leaving it stops the child."""
@@ -114,7 +132,8 @@ class TrackingProcess:
         self._q = ctx.Queue(maxsize=QUEUE_FRAMES)
         self._proc = ctx.Process(target=_worker, name="forest-slam-tracking", daemon=True,
                                  args=(cfg.model_dump(mode="json"), str(bag), calibration,
-                                       logging.getLogger().getEffectiveLevel(), self._q))
+                                       # the run log keeps INFO (it is set up after this starts), -v debug
+                                       min(logging.INFO, logging.getLogger().getEffectiveLevel()), self._q))
         self.summary: TrackingSummary | None = None
 
     def __enter__(self) -> "TrackingProcess":

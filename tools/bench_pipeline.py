@@ -5,7 +5,8 @@ the real-time factor (frames/s over the camera rate), per-stage milliseconds (me
 peak memory and the ATE of every trajectory. SLAM frames/s (and the real-time factor) count
 from the first frame to the fused map: tracking, local BA, loop closing, the final optimisation
 and map fusion; whole-run frames/s also count what follows (evaluation against the ground truth,
-the map's comparison with the scan, plots, the report). The BA-only trajectory is computed only
+the map's comparison with the scan, plots, the report); wall s is the command's whole wall-clock
+time (Python's imports and the networks' loading included). The BA-only trajectory is computed only
 with --set eval.compare_ba=true (it runs a second back end).
 
     .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
@@ -129,10 +130,10 @@ def fmt(v, nd=1) -> str:
 def table(rows: list[dict]) -> str:
     cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "slam_fps", "rt_factor", "fps"] + \
         [s for _, s in STAGES] + \
-        ["peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
+        ["wall_s", "peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
     head = ["sequence", "condition", "seed", "features", "frames", "kf", "SLAM frames/s", "x real time",
             "whole run frames/s"] + \
-        [f"{s} ms (med/p95)" for _, s in STAGES] + ["peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
+        [f"{s} ms (med/p95)" for _, s in STAGES] + ["wall s", "peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
     from forestslam.reporting.tables import markdown_table
 
     nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "slam_fps", "rt_factor") else 0) for c in cols}
