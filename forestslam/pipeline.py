@@ -86,7 +86,7 @@ class RunState:
     kf_odometry: dict[int, np.ndarray] = field(default_factory=dict)
     timings: dict[str, list[float]] = field(default_factory=dict)
     loops: list[dict[str, Any]] = field(default_factory=list)
-    tracking_rss_mb: float = 0.0            # peak memory of the tracking process (concurrent runs)
+    tracking_rss_mb: float = 0.0            # memory of both processes while tracking (concurrent runs)
 
     def time(self, key: str, ms: float) -> None:
         self.timings.setdefault(key, []).append(ms)
@@ -626,6 +626,14 @@ def _map_range(cfg: Config, st: Stages, camera) -> float:
     return max(r)
 
 
+def _current_rss_mb() -> float:
+    """This process's resident memory now (Linux /proc; elsewhere its peak so far)."""
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None, record=None,
          tracking=None) -> dict[str, Any]:
     """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here)."""
@@ -654,7 +662,8 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
             tracking_stats = dict(tracking.summary.stats)
             seq.stats.update(tracking.summary.sequence_stats)
             seq.metadata.update(tracking.summary.sequence_metadata)
-            state.tracking_rss_mb = tracking.summary.peak_rss_mb
+            # both processes at once: this one's memory now (it grows over the run) + the tracker's peak
+            state.tracking_rss_mb = _current_rss_mb() + tracking.summary.peak_rss_mb
         else:
             from forestslam.tracking_process import track_frames
 
@@ -735,8 +744,8 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
         metrics.map = {"skipped": st.map_skipped}
     metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start,
                                               slam_s)
-    # with the tracking process, the sum of both processes' peaks (an upper bound of the run's)
-    metrics.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + state.tracking_rss_mb
+    # with the tracking process: the larger of this process's peak and both processes' while tracking
+    metrics.peak_rss_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, state.tracking_rss_mb)
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)
     outputs.write_plots(out, cam_traj, gt, [(lp["i"], lp["j"]) for lp in state.loops], state.kf_frame_index,
