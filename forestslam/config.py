@@ -172,8 +172,8 @@ class Config(_Strict):
     name: str = "forest-slam"
     mode: Literal["stereo", "mono"] = "stereo"
     device: str = "auto"
-    # Tracking in its own process ahead of the other stages: the same results, sooner; false: one process
-    concurrent: bool = True
+    # Tracking in its own process ahead of the others, same results: 2-15 % less wall time on 2 cores, ~0.9 GB more
+    concurrent: bool = True                 # memory with a learned front end (docs/experiments.md); false: one process
     calibration: CalibrationConfig | None = None
     dataset: DatasetConfig = Field(default_factory=DatasetConfig)
     features: FeaturesConfig = Field(default_factory=FeaturesConfig)
