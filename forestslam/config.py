@@ -172,8 +172,8 @@ class Config(_Strict):
     name: str = "forest-slam"
     mode: Literal["stereo", "mono"] = "stereo"
     device: str = "auto"
-    # Tracking in its own process ahead of the others, same results: 2-15 % less wall time on 2 cores, ~0.9 GB more
-    concurrent: bool = True                 # memory with a learned front end (docs/experiments.md); false: one process
+    # Tracking in its own process, same results: 2-15 % less wall time on 2 cores, ~0.9 GB more memory (docs)
+    concurrent: bool = True
     calibration: CalibrationConfig | None = None
     dataset: DatasetConfig = Field(default_factory=DatasetConfig)
     features: FeaturesConfig = Field(default_factory=FeaturesConfig)
