@@ -24,8 +24,8 @@ class BackendConfig(BaseModel):
     huber_k: float = Field(0.5, gt=0)
     chi2_threshold: float = 7.815               # stereo observation outlier test, 3 dof, 95 %
     chi2_threshold_mono: float = 5.991          # monocular observation outlier test, 2 dof, 95 %
-    # a landmark whose observations jointly fail the chi-square test at this p is removed whole (swaying leaves);
-    dynamic_landmarks: bool = True              # on: neutral on sharp and swaying loops (docs/experiments.md)
+    # remove a landmark whole when its observations jointly fail the chi-square test at this p (swaying leaves)
+    dynamic_landmarks: bool = False             # off: neutral under sway, up to 34 % worse SLAM under blur (docs)
     dynamic_p_value: float = Field(1e-3, gt=0, lt=1)
     use_mono_observations: bool = True          # a re-observation without a stereo match -> projection factor
     min_observations_between: int = 20          # fewer shared landmarks -> add an odometry between factor

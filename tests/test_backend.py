@@ -239,16 +239,17 @@ def test_swaying_landmarks_are_removed_whole_and_counted(monkeypatch):
     rng, poses, pts, fe = _scene(seed=3)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.25, moving_fraction=0.15,
                         moving_amplitude_m=0.1)
-    be, stats = _run(seq, global_opt=False)
+    on = BackendConfig(dynamic_landmarks=True)
+    be, stats = _run(seq, on, global_opt=False)
     n_dyn = sum(s.n_dynamic for s in stats)
     assert n_dyn == len(removed) == be.metrics()["dynamic_landmarks"] >= 10
     assert np.mean(seq.moving[removed]) >= 0.9
     monkeypatch.undo()
     rng, poses, pts, fe = _scene(seed=3)
     static = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.25)
-    _, stats = _run(static, global_opt=False)
+    _, stats = _run(static, on, global_opt=False)
     assert sum(s.n_dynamic for s in stats) <= 2
-    _, stats = _run(seq, BackendConfig(dynamic_landmarks=False), global_opt=False)
+    _, stats = _run(seq, global_opt=False)                     # the default: off
     assert sum(s.n_dynamic for s in stats) == 0
 
 
