@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import pickle
 import queue
 import resource
 import sys
@@ -101,10 +102,11 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q) 
         q.put(("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata),
                                       resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)))
     except BaseException as e:        # noqa: BLE001 - everything goes back to the run's process
-        try:
-            q.put(("error", e, traceback.format_exc()))
+        try:                          # the queue pickles in a background thread: try it here first
+            pickle.dumps(e)
         except Exception:             # an exception that does not pickle: its text
-            q.put(("error", RuntimeError(f"{type(e).__name__}: {e}"), traceback.format_exc()))
+            e = RuntimeError(f"{type(e).__name__}: {e}")
+        q.put(("error", e, traceback.format_exc()))
 
 
 @contextlib.contextmanager
