@@ -106,7 +106,6 @@ def peer_metrics(name: str, cfg, task: SweepTask, metrics: dict[str, Any]) -> di
     if name != "orbslam3":
         raise ValueError(f"unknown peer {name!r}; known: {', '.join(PEERS)}")
     out = dict(metrics, trajectories=dict(metrics.get("trajectories") or {}))
-    t0 = time.perf_counter()
     try:
         res = orbslam3.run_orbslam3(task.bag, Path(task.out_dir) / name, dataset=cfg.dataset.model_dump(),
                                     calibration=None if cfg.calibration is None else cfg.calibration.model_dump(),
@@ -115,11 +114,10 @@ def peer_metrics(name: str, cfg, task: SweepTask, metrics: dict[str, Any]) -> di
         log.error("peer %s failed on %s: %s", name, task.bag, e)
         out["peer_errors"] = {**out.get("peer_errors", {}), name: str(e)}
         return out
-    wall = time.perf_counter() - t0
     if res.ground_truth is not None and "rpe_segment_m" in metrics:
         m = evaluate(Trajectory.read_tum(res.trajectory), Trajectory.read_tum(res.ground_truth),
                      segment_m=metrics["rpe_segment_m"], mono=False, name=name).to_dict()
-        out["trajectories"][name] = {**m, "fps": res.frames / max(wall, 1e-9), "vocabulary": res.vocabulary}
+        out["trajectories"][name] = {**m, "fps": res.fps, "vocabulary": res.vocabulary}
     return out
 
 

@@ -44,11 +44,32 @@ def test_orbslam3_stereo_run_gives_a_trajectory(tmp_path, capsys):
     out = tmp_path / "peer"
     assert main(["peer", "orbslam3", "--bag", str(res["bag"]), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "ORB-SLAM3: 16 frames" in text and "trained here" in text
-    est = Trajectory.read_tum(out / peer.TRAJECTORY_FILE)
+    assert "ORB-SLAM3: 16 frames" in text and "trained here" in text and "frames/s" in text
     gt = Trajectory.read_tum(out / peer.GT_FILE)
-    assert len(est) >= 12 and est.frame == "left_camera"
     from forestslam.evaluation.trajectory import evaluate
 
-    m = evaluate(est, gt, segment_m=1.0)
-    assert m.ate_rmse_m is not None and m.ate_rmse_m < 0.05
+    for name in (peer.TRAJECTORY_FILE, peer.ONLINE_FILE):          # final and online, both in our world
+        est = Trajectory.read_tum(out / name)
+        assert len(est) >= 12 and est.frame == "left_camera"
+        m = evaluate(est, gt, segment_m=1.0)
+        assert m.ate_rmse_m is not None and m.ate_rmse_m < 0.05, name
+
+
+def test_vocabulary_command_trains_from_bags_and_keeps_an_existing_file(tmp_path, capsys):
+    from forestslam.datasets.synth import synthesize
+
+    res = synthesize(tmp_path / "seq", "v", frames=6, trajectory="loop", seed=3, scale=0.5, progress=False,
+                     still_s=0.0, map_spacing=0.2, map_radius=6.0)
+    voc = tmp_path / "voc.txt"
+    args = ["peer", "orbslam3-vocab", "--bags", str(res["bag"]), "--out", str(voc), "--step", "2",
+            "--k", "4", "--levels", "3"]
+    assert main(args) == 0
+    assert "3 images of 1 sequence(s)" in capsys.readouterr().out
+    lines = voc.read_text().split("\n")
+    assert lines[0] == "4 3 0 0" and 1 < sum(int(ln.split()[1]) for ln in lines[1:]) <= 64
+    before = voc.read_bytes()
+    assert main(args) == 2                                              # exists: refused, kept
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--overwrite" in err[0] and voc.read_bytes() == before
+    assert main(args[:5] + [str(tmp_path / "voc.bin")] + args[6:]) == 2   # DBoW2 text only
+    assert ".txt" in capsys.readouterr().err

@@ -104,7 +104,8 @@ def _fake_peer(monkeypatch) -> list:
         _line(300, 0.1 * (1.01 + 0.001 * k), 1.0).write_tum(out / orbslam3.TRAJECTORY_FILE)
         _line(300, 0.1, 1.0).write_tum(out / orbslam3.GT_FILE)
         calls.append((Path(bag).name, k))
-        return orbslam3.PeerResult(out / orbslam3.TRAJECTORY_FILE, out / orbslam3.GT_FILE, "trained here", 300, {})
+        return orbslam3.PeerResult(out / orbslam3.TRAJECTORY_FILE, None, out / orbslam3.GT_FILE, "trained here", 300,
+                                   {}, 10.0, 30.0)
 
     monkeypatch.setattr(orbslam3, "available", lambda: None)
     monkeypatch.setattr(orbslam3, "run_orbslam3", run)

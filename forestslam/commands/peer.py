@@ -25,6 +25,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                                  "pyorbslam3's cache; else a small one is trained from the sequence)")
     o.add_argument("--orb-features", type=int, default=1200, help="ORB features per image (ORBextractor.nFeatures)")
     o.set_defaults(func=run_orbslam3)
+    v = s.add_parser("orbslam3-vocab", help="train an ORB vocabulary (DBoW2 text, as ORBvoc.txt) from sequences",
+                     description="Hierarchical k-majority clustering of the ORB descriptors of rectified left "
+                                 "images into a DBoW2 text vocabulary for `peer orbslam3 --vocabulary`, for when "
+                                 "ORB-SLAM3's own ORBvoc.txt cannot be had.")
+    v.add_argument("--bags", "-b", type=Path, nargs="+", required=True, help="ROS1/ROS2 bags or image folders")
+    v.add_argument("--out", "-o", type=Path, required=True, help="vocabulary file to write (.txt)")
+    v.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    v.add_argument("--config", "-c", type=Path, help="config YAML (dataset topics, calibration)")
+    v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    v.add_argument("--step", type=int, default=10, help="use every STEP-th frame (default 10)")
+    v.add_argument("--orb-features", type=int, default=1200, help="ORB features per image (default 1200)")
+    # 10 x 6 as ORBvoc.txt: with fewer levels ORB-SLAM3's loop detector found no loop on a forest loop
+    v.add_argument("--k", type=int, default=10, help="children per node (default 10)")
+    v.add_argument("--levels", type=int, default=6, help="tree depth (default 6)")
+    v.set_defaults(func=train_vocab)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -55,16 +70,50 @@ def run_orbslam3(args: argparse.Namespace) -> int:
                                 n_features=args.orb_features)
     traj = args.out / res.trajectory.name
     gt_file = None if res.ground_truth is None else args.out / res.ground_truth.name
-    print(f"ORB-SLAM3: {res.frames} frames, tracking states {res.states}")
+    online = None if res.online is None else args.out / res.online.name
+    ms = "n/a" if res.track_ms_median is None else f"{res.track_ms_median:.1f} ms"
+    print(f"ORB-SLAM3: {res.frames} frames in {res.wall_s:.1f} s ({res.fps:.1f} frames/s; one track call "
+          f"{ms} median), tracking states {res.states}")
     print(f"vocabulary: {res.vocabulary}")
-    print(f"trajectory: {traj}")
+    print(f"trajectory: {traj} (final){'' if online is None else f', {online} (online)'}")
     if gt_file is not None:
         from forestslam.evaluation.trajectory import COMPARE_COLUMNS, evaluate_many, metrics_table_markdown
         from forestslam.datasets.trajectory import Trajectory
 
         gt = Trajectory.read_tum(gt_file)
-        rows = evaluate_many({"orbslam3": Trajectory.read_tum(traj)}, gt)
+        ests = {"orbslam3": traj} if online is None else {"orbslam3-online": online, "orbslam3": traj}
+        rows = evaluate_many({k: Trajectory.read_tum(v) for k, v in ests.items()}, gt)
         print(metrics_table_markdown(rows, COMPARE_COLUMNS), end="")
-        print(f"compare with a run: forest-slam compare --gt {gt_file} --est orbslam3={traj} "
-              f"--run RUN_DIR --out DIR")
+        est_args = " ".join(f"{k}={v}" for k, v in ests.items())
+        print(f"compare with a run: forest-slam compare --gt {gt_file} --est {est_args} --run RUN_DIR --out DIR")
+    return 0
+
+
+def train_vocab(args: argparse.Namespace) -> int:
+    """ORB descriptors of every --step-th rectified left image of each sequence -> a DBoW2 text vocabulary."""
+    import cv2
+
+    from forestslam.config import load_config
+    from forestslam.errors import UserError
+    from forestslam.peers import orbslam3 as peer
+
+    if args.out.suffix != ".txt":
+        raise UserError(f"--out {args.out}: ORB-SLAM3 reads a text vocabulary: give a .txt file")
+    if args.out.exists() and not args.overwrite:
+        raise UserError(f"{args.out} exists: give --overwrite to replace it")
+    cfg = load_config(args.config, list(args.set or []))
+    orb = cv2.ORB_create(args.orb_features)
+    descs = []
+    for bag in args.bags:
+        if not bag.exists():
+            raise UserError(f"sequence not found: {bag}")
+        seq = peer.open_sequence_for_peer(bag, cfg.dataset.model_dump(),
+                                          None if cfg.calibration is None else cfg.calibration.model_dump())
+        for frame in seq:
+            if frame.index % args.step == 0:
+                descs.append(orb.detectAndCompute(peer.grey(seq.calibration.rectify(frame).left), None)[1])
+    n_words = peer.train_vocabulary(descs, args.out, k=args.k, levels=args.levels)
+    print(f"vocabulary: {args.out}: {n_words} words (k={args.k}, {args.levels} levels) from the ORB features "
+          f"of {len(descs)} images of {len(args.bags)} sequence(s)")
+    print(f"use it with: forest-slam peer orbslam3 --bag B --out DIR --vocabulary {args.out}")
     return 0

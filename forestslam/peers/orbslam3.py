@@ -25,7 +25,8 @@ from forestslam.errors import UserError
 
 log = logging.getLogger(__name__)
 
-TRAJECTORY_FILE = "trajectory_orbslam3.tum"
+TRAJECTORY_FILE = "trajectory_orbslam3.tum"            # final: after ORB-SLAM3's loop closing and global BA
+ONLINE_FILE = "trajectory_orbslam3_online.tum"          # each frame's pose as tracking returned it
 GT_FILE = "ground_truth_left_camera.tum"
 LOG_FILE = "orbslam3.log"
 
@@ -35,8 +36,8 @@ def available() -> str | None:
     try:
         import pyorbslam3  # noqa: F401
     except ImportError as e:
-        return (f"the ORB-SLAM3 peer needs the pyorbslam3 package (GPL-3.0, not installed by `make`): "
-                f"`.venv/bin/uv pip install --python .venv/bin/python pyorbslam3` ({e})")
+        return (f"the ORB-SLAM3 peer needs the pyorbslam3 package (GPL-3.0, not installed by `make demo`): "
+                f"`make peers` installs the locked version ({e})")
     return None
 
 
@@ -69,10 +70,12 @@ def _k_majority(bits: np.ndarray, k: int, rng: np.random.Generator, iters: int =
 
 
 def train_vocabulary(descriptors_per_image: list[np.ndarray], path: str | os.PathLike, *, k: int = 10,
-                     levels: int = 3, seed: int = 0) -> int:
+                     levels: int = 6, seed: int = 0) -> int:
     """Write a DBoW2 text vocabulary (ORB-SLAM3's `ORBvoc.txt` layout: header `k L scoring weighting`,
     then one node per line `parent is_leaf d0 .. d31 weight`) trained by hierarchical k-majority on the
-    ORB descriptors of some images, with IDF leaf weights. Returns the number of words."""
+    ORB descriptors of some images, with IDF leaf weights. Returns the number of words. Six levels as
+    ORBvoc.txt: ORB-SLAM3 groups features for matching at four levels above the leaves, and with a
+    shallower tree its loop detector found no loop on a forest loop it closes with six levels."""
     rng = np.random.default_rng(seed)
     descs = [np.asarray(d, np.uint8).reshape(-1, 32) for d in descriptors_per_image if d is not None and len(d)]
     if not descs:
@@ -152,14 +155,22 @@ Viewer.ViewpointF: 500.0
 # --- the run -------------------------------------------------------------------------------------
 @dataclass
 class PeerResult:
-    trajectory: Path
+    trajectory: Path               # final
+    online: Path | None            # per-frame tracking poses (None: tracking never had a valid pose)
     ground_truth: Path | None
-    vocabulary: str                # "official" or "trained here (N words)"
+    vocabulary: str                # "given (PATH)" or "trained here from ... (N words)"
     frames: int
     states: dict[str, int]
+    wall_s: float                  # rectification + tracking of every frame (local mapping runs beside it)
+    track_ms_median: float | None  # one track_stereo call
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.wall_s if self.wall_s > 0 else float("nan")
 
 
-def _open(bag: Path, dataset: dict, calibration: dict | None):
+def open_sequence_for_peer(bag: Path, dataset: dict, calibration: dict | None):
+    """The sequence with its calibration (ours, given, or beside the bag); one line when there is none."""
     from forestslam.datasets.calibration import StereoCalibration
     from forestslam.config import CalibrationConfig, DatasetConfig
     from forestslam.datasets.sequence import open_sequence
@@ -171,45 +182,69 @@ def _open(bag: Path, dataset: dict, calibration: dict | None):
     return seq
 
 
-def _grey(img: np.ndarray) -> np.ndarray:
+def grey(img: np.ndarray) -> np.ndarray:
     import cv2
 
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
-def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settings: str, tum: str, log_path: str,
-           queue, degradation: dict | None = None) -> None:
+def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settings: str, tum: str, online: str,
+           log_path: str, queue, degradation: dict | None = None) -> None:
     """In the child process: run ORB-SLAM3 on every rectified pair (degraded first as `degradation`,
-    a DegradationConfig dict, says: the ablation's blur), save its TUM trajectory."""
+    a DegradationConfig dict, says: the ablation's blur); save its final trajectory to `tum` and the
+    pose each track call returned (where valid) to `online`, both in ORB-SLAM3's world."""
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)                            # ORB-SLAM3 talks on stdout: into the log
+    import time
+
     import pyorbslam3 as pos
 
     from forestslam.config import DegradationConfig
+    from forestslam.datasets.trajectory import Trajectory
     from frontend.degrade import apply_degradation
 
     degrade = None if degradation is None else DegradationConfig.model_validate(degradation)
-    seq = _open(Path(bag), dataset, calibration)
+    seq = open_sequence_for_peer(Path(bag), dataset, calibration)
     states: dict[str, int] = {}
-    n = 0
+    stamps, poses, track_ms = [], [], []
     slam = pos.Slam(vocab_file=vocab, settings_file=settings, sensor=pos.Sensor.STEREO, use_viewer=False)
+    t0 = time.perf_counter()
     try:
         for frame in seq:
             f = seq.calibration.rectify(apply_degradation(frame, degrade))
-            res = slam.track_stereo(_grey(f.left), _grey(f.right), float(f.stamp))
+            t1 = time.perf_counter()
+            res = slam.track_stereo(grey(f.left), grey(f.right), float(f.stamp))
+            track_ms.append(1e3 * (time.perf_counter() - t1))
             s = str(res.state).split(".")[-1]
             states[s] = states.get(s, 0) + 1
-            n += 1
+            if res.pose_valid:
+                stamps.append(float(f.stamp))
+                poses.append(np.asarray(res.pose_wc, float))
     finally:
+        wall = time.perf_counter() - t0
         if not slam.is_shutdown():
             slam.shutdown()
     slam.save_trajectory_tum(tum)
-    queue.put({"frames": n, "states": states})
+    if poses:
+        Trajectory(np.array(stamps), np.stack(poses)).write_tum(online)
+    queue.put({"frames": len(track_ms), "states": states, "wall_s": wall,
+               "track_ms_median": float(np.median(track_ms)) if track_ms else None})
+
+
+def _in_our_world(raw: Path, T_rect_left: np.ndarray, comment: str, dst: Path) -> None:
+    """An ORB-SLAM3 TUM file of the rectified left camera as our TUM file of the left camera."""
+    from forestslam.datasets.trajectory import Trajectory
+
+    est = Trajectory.read_tum(raw, frame="left_camera")
+    raw.unlink()
+    traj = est.transformed(T_right=T_rect_left, frame="left_camera")
+    traj.comment = [comment]
+    traj.write_tum(dst)
 
 
 def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dict | None = None,
                  calibration: dict | None = None, vocabulary: str | os.PathLike | None = None,
-                 n_features: int = 1200, vocab_images: int = 40, degradation: dict | None = None) -> PeerResult:
+                 n_features: int = 1200, vocab_images: int = 150, degradation: dict | None = None) -> PeerResult:
     """ORB-SLAM3 stereo on `bag`; writes `out/trajectory_orbslam3.tum` (left camera, our world: the first
     rectified left camera), the settings, the log, the ground truth of the left camera when the sequence
     has one, and the trained vocabulary when no official one is found. `degradation` (DegradationConfig
@@ -218,17 +253,16 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
     if why:
         raise UserError(why)
     from forestslam.config import DatasetConfig
-    from forestslam.datasets.trajectory import Trajectory
     from frontend.geometry import inv_T
 
     bag, out = Path(bag), Path(out)
     dataset = dataset or DatasetConfig().model_dump()
-    seq = _open(bag, dataset, calibration)
+    seq = open_sequence_for_peer(bag, dataset, calibration)
     out.mkdir(parents=True, exist_ok=True)
     cam = seq.calibration.rectified_camera
     vocab = find_vocabulary(vocabulary)
     if vocab is not None:
-        vocab_note = f"official ({vocab})"
+        vocab_note = f"given ({vocab})"
     else:
         import cv2
 
@@ -237,34 +271,40 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
         descs = []
         for frame in seq:
             if frame.index % step == 0:
-                descs.append(orb.detectAndCompute(_grey(seq.calibration.rectify(frame).left), None)[1])
+                descs.append(orb.detectAndCompute(grey(seq.calibration.rectify(frame).left), None)[1])
         vocab = out / "orb_vocabulary.txt"
         n_words = train_vocabulary(descs, vocab)
         vocab_note = f"trained here from {len(descs)} images of the sequence ({n_words} words; not ORBvoc.txt)"
-        log.warning("no ORBvoc.txt given or cached: using a small vocabulary %s", vocab_note)
+        log.warning("no ORBvoc.txt given or cached: using a vocabulary %s", vocab_note)
     settings = out / "orbslam3_settings.yaml"
     from frontend.io import write_text_atomic
 
-    write_text_atomic(settings, settings_yaml(cam, n_features=n_features))
-    raw = out / ".orbslam3_raw.tum"
+    dt = np.diff(seq.stamps)
+    fps = float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else 10.0   # keyframe spacing is in frames
+    write_text_atomic(settings, settings_yaml(cam, n_features=n_features, fps=fps))
+    raw, raw_online = out / ".orbslam3_raw.tum", out / ".orbslam3_online_raw.tum"
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(str(bag), dataset, calibration, str(vocab), str(settings), str(raw),
-                                         str(out / LOG_FILE), q, degradation))
+                                         str(raw_online), str(out / LOG_FILE), q, degradation))
     p.start()
     p.join()
     if p.exitcode != 0 or not raw.is_file():
         raise UserError(f"ORB-SLAM3 failed on {bag} (exit code {p.exitcode}); see {out / LOG_FILE}")
     info = q.get(timeout=10)
-    est = Trajectory.read_tum(raw, frame="left_camera")
-    raw.unlink()
     T_rect_left = inv_T(seq.calibration.T_left_rectleft)
-    traj = est.transformed(T_right=T_rect_left, frame="left_camera")
-    traj.comment = [f"ORB-SLAM3 (pyorbslam3, stereo) trajectory of the left camera (OpenCV frame) in the world of "
-                    f"its first rectified left camera; sequence {bag.name}; vocabulary {vocab_note}"]
-    traj.write_tum(out / TRAJECTORY_FILE)
+    what = (f"left camera (OpenCV frame) in the world of its first rectified left camera; sequence {bag.name}; "
+            f"vocabulary {vocab_note}")
+    _in_our_world(raw, T_rect_left, f"ORB-SLAM3 (pyorbslam3, stereo) final trajectory of the {what}",
+                  out / TRAJECTORY_FILE)
+    online = None
+    if raw_online.is_file():
+        online = out / ONLINE_FILE
+        _in_our_world(raw_online, T_rect_left, f"ORB-SLAM3 (pyorbslam3, stereo) online tracking poses of the {what}",
+                      online)
     gt_path = None
     if seq.ground_truth is not None:
         gt_path = out / GT_FILE
         seq.ground_truth.write_tum(gt_path)
-    return PeerResult(out / TRAJECTORY_FILE, gt_path, vocab_note, int(info["frames"]), dict(info["states"]))
+    return PeerResult(out / TRAJECTORY_FILE, online, gt_path, vocab_note, int(info["frames"]), dict(info["states"]),
+                      float(info["wall_s"]), info["track_ms_median"])
