@@ -22,7 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--max-frames", type=int, help="read at most this many stereo pairs")
     o.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     o.add_argument("--vocabulary", type=Path, help="ORB-SLAM3's ORBvoc.txt (default: $PYORBSLAM3_VOCAB or "
-                                                 "pyorbslam3's cache; else a small one is trained from the sequence)")
+                                                 "pyorbslam3's cache; else a 10 x 6 one is trained from 150 images of the "
+                                                 "sequence)")
     o.add_argument("--orb-features", type=int, default=1200, help="ORB features per image (ORBextractor.nFeatures)")
     o.set_defaults(func=run_orbslam3)
     v = s.add_parser("orbslam3-vocab", help="train an ORB vocabulary (DBoW2 text, as ORBvoc.txt) from sequences",
@@ -101,12 +102,15 @@ def train_vocab(args: argparse.Namespace) -> int:
         raise UserError(f"--out {args.out}: ORB-SLAM3 reads a text vocabulary: give a .txt file")
     if args.out.exists() and not args.overwrite:
         raise UserError(f"{args.out} exists: give --overwrite to replace it")
+    if args.step < 1:
+        raise UserError(f"--step must be 1 or more, got {args.step}")
+    for bag in args.bags:
+        if not bag.exists():
+            raise UserError(f"sequence not found: {bag}")
     cfg = load_config(args.config, list(args.set or []))
     orb = cv2.ORB_create(args.orb_features)
     descs = []
     for bag in args.bags:
-        if not bag.exists():
-            raise UserError(f"sequence not found: {bag}")
         seq = peer.open_sequence_for_peer(bag, cfg.dataset.model_dump(),
                                           None if cfg.calibration is None else cfg.calibration.model_dump())
         for frame in seq:

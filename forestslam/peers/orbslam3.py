@@ -1,12 +1,12 @@
 """ORB-SLAM3 (stereo, through the `pyorbslam3` bindings) on one of our sequences: the rectified pairs our
-reader gives, an ORB-SLAM3 settings file written from our rectified camera, and the trajectory back as a
-TUM file of the left camera in our run's world, for `forest-slam compare`.
+reader gives, an ORB-SLAM3 settings file written from our rectified camera, and its online and final
+trajectories back as TUM files of the left camera in our run's world, for `forest-slam compare`.
 
 ORB-SLAM3 needs a DBoW2 ORB vocabulary. The official `ORBvoc.txt` (139 MB, ORB-SLAM3's repository) is
-used when given (or found by pyorbslam3 through `$PYORBSLAM3_VOCAB` or its cache); without it a small
-vocabulary is trained here from the sequence's own ORB descriptors (`train_vocabulary`). That one is
-enough for tracking and local mapping, but place recognition (relocalisation, loops) is weaker than with
-the official one, so such numbers are not ORB-SLAM3's published behaviour; the output says which was used.
+used when given (or found by pyorbslam3 through `$PYORBSLAM3_VOCAB` or its cache); without it one of the
+same shape is trained here from the sequence's own ORB descriptors (`train_vocabulary`; `forest-slam
+peer orbslam3-vocab` trains one from other sequences). Such numbers are not ORB-SLAM3's published
+behaviour with ORBvoc.txt; the output says which vocabulary was used.
 ORB-SLAM3 runs in a child process: a crash inside it becomes an error message, not a lost session.
 """
 
