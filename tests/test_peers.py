@@ -73,3 +73,22 @@ def test_vocabulary_command_trains_from_bags_and_keeps_an_existing_file(tmp_path
     assert len(err) == 1 and "--overwrite" in err[0] and voc.read_bytes() == before
     assert main(args[:5] + [str(tmp_path / "voc.bin")] + args[6:]) == 2   # DBoW2 text only
     assert ".txt" in capsys.readouterr().err
+
+
+def test_peer_blur_reaches_orbslam3_like_the_run(tmp_path, capsys, monkeypatch):
+    from forestslam.datasets.synth import synthesize
+
+    res = synthesize(tmp_path / "seq", "b", frames=4, trajectory="loop", seed=3, scale=0.5, progress=False,
+                     still_s=0.0, map_spacing=0.2, map_radius=6.0)
+    seen = {}
+
+    def fake(bag, out, **kw):
+        seen.update(kw)
+        raise peer.UserError("stop here")
+
+    monkeypatch.setattr(peer, "available", lambda: None)
+    monkeypatch.setattr(peer, "run_orbslam3", fake)
+    assert main(["peer", "orbslam3", "--bag", str(res["bag"]), "--out", str(tmp_path / "o"), "--blur", "10",
+                 "--max-frames", "3"]) == 2
+    assert seen["degradation"]["blur_kernel"] == 10 and seen["dataset"]["max_frames"] == 3
+    assert "stop here" in capsys.readouterr().err and not (tmp_path / "o").exists()

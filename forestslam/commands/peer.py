@@ -20,6 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--config", "-c", type=Path, help="config YAML (dataset topics, calibration)")
     o.add_argument("--calib", type=Path, help="calibration YAML, ours or a Kalibr camchain")
     o.add_argument("--max-frames", type=int, help="read at most this many stereo pairs")
+    o.add_argument("--blur", type=int, help="motion-blur kernel size applied to both images, as `run --blur`")
     o.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     o.add_argument("--vocabulary", type=Path, help="ORB-SLAM3's ORBvoc.txt (default: $PYORBSLAM3_VOCAB or "
                                                  "pyorbslam3's cache; else a 10 x 6 one is trained from 150 images of the "
@@ -56,10 +57,9 @@ def run_orbslam3(args: argparse.Namespace) -> int:
     if why:
         raise UserError(why)
     check_output_folder(args.out, args.overwrite)
-    overrides = list(args.set or [])
-    if args.max_frames is not None:
-        overrides.append(f"dataset.max_frames={args.max_frames}")
-    cfg = load_config(args.config, overrides)
+    from forestslam.commands.run import overrides_from_args
+
+    cfg = load_config(args.config, overrides_from_args(args))
     cal = cfg.calibration
     if args.calib is not None:
         from forestslam.datasets.kalibr import read_calibration
@@ -68,7 +68,7 @@ def run_orbslam3(args: argparse.Namespace) -> int:
     with output_folder(args.out, args.overwrite, "peer") as tmp:
         res = peer.run_orbslam3(args.bag, tmp, dataset=cfg.dataset.model_dump(),
                                 calibration=None if cal is None else cal.model_dump(), vocabulary=args.vocabulary,
-                                n_features=args.orb_features)
+                                n_features=args.orb_features, degradation=cfg.degradation.model_dump())
     traj = args.out / res.trajectory.name
     gt_file = None if res.ground_truth is None else args.out / res.ground_truth.name
     online = None if res.online is None else args.out / res.online.name
