@@ -82,7 +82,8 @@ class RunMetrics:
     trajectories: dict[str, Any] | None = None        # name -> evaluation.trajectory.TrajectoryMetrics
     map: dict[str, Any] | None = None                 # point counts and evaluation, or why skipped
     timings: RunTimings | None = None
-    peak_rss_mb: float | None = None
+    peak_rss_mb: float | None = None                  # the whole run, evaluation against ground truth included
+    peak_rss_slam_mb: float | None = None             # until the SLAM result (trajectories, fused map) is complete
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}

@@ -717,6 +717,11 @@ def _replay(cfg: Config, rec: Record, fe, out: Path, progress: bool) -> dict[str
     return _finish(cfg, st, state, inputs, out, t_start, None)
 
 
+def _peak_rss_mb(state: RunState) -> float:
+    """This process's peak memory so far, or both processes' while tracking where that was more."""
+    return max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, state.tracking_rss_mb)
+
+
 def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Path, t_start: float,
             recorder=None) -> dict[str, Any]:
     """After the last frame: the final optimisations, the trajectories and their evaluation, the
@@ -731,6 +736,8 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
         fused = _fuse_maps(cfg, st, inputs.seq, best, kf_poses_by_name, cam_traj)
         state.time("map_fusion_ms", (time.perf_counter() - t0) * 1e3)
     slam_s = time.perf_counter() - t_start          # the SLAM result is complete: evaluation and outputs follow
+    # with the tracking process: the larger of this process's peak and both processes' while tracking
+    metrics.peak_rss_slam_mb = _peak_rss_mb(state)
     if gt is not None:
         _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)
     if fused is not None:
@@ -744,8 +751,7 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
         metrics.map = {"skipped": st.map_skipped}
     metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start,
                                               slam_s)
-    # with the tracking process: the larger of this process's peak and both processes' while tracking
-    metrics.peak_rss_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, state.tracking_rss_mb)
+    metrics.peak_rss_mb = _peak_rss_mb(state)
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)
     outputs.write_plots(out, cam_traj, gt, [(lp["i"], lp["j"]) for lp in state.loops], state.kf_frame_index,

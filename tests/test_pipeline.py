@@ -50,6 +50,7 @@ def test_run_writes_every_output(run):
     assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
     t = metrics["timings"]       # the SLAM result (to the fused map) comes before evaluation and outputs
     assert 0 < t["slam_s"] < t["total_s"] and t["slam_fps"] > t["fps"] and t["map_fusion_ms"]["n"] == 1
+    assert 100 < metrics["peak_rss_slam_mb"] <= metrics["peak_rss_mb"]     # memory to the SLAM result, and in all
 
 
 def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run, tiny_bag, tmp_path):
@@ -114,7 +115,7 @@ def test_map_is_compared_with_the_ground_truth_scan(run):
 def _without_timings(m):
     if isinstance(m, dict):
         return {k: _without_timings(v) for k, v in m.items()
-                if k not in ("timings", "peak_rss_mb") and not k.endswith("_ms")}
+                if k not in ("timings", "peak_rss_mb", "peak_rss_slam_mb") and not k.endswith("_ms")}
     return m
 
 
