@@ -234,7 +234,8 @@ def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range:
 
 def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoCamera, max_range: float, *,
                     downscale: int = 4, gap_m: float = 0.2, gap_rel: float = 0.02, min_depth_m: float = 0.2,
-                    gt_spacing_m: float | None = None, max_splat_px: int = 6) -> np.ndarray:
+                    gt_spacing_m: float | None = None, max_splat_px: int = 6,
+                    tree: cKDTree | None = None) -> np.ndarray:
     """(N,) bool: scan points that some camera (poses T_w_c (K,4,4), pinhole `camera`) sees within
     `max_range` metres: inside its image and not hidden behind other scan points.
 
@@ -245,14 +246,15 @@ def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoC
     occluder has). An approximation: against ray-cast truth on the synthetic forest (480x300,
     8 m) it keeps 96-98 % of the visible samples, and 2-20 % of what it keeps is hidden ground just
     behind an object's foot (within a pixel's depth span). Cost: about a second per pose with
-    100k scan points in range (2 shared cores).
+    100k scan points in range (2 shared cores). `tree`: a cKDTree of `points` already built (a scan
+    of millions of points is not indexed twice).
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     vis = np.zeros(len(P), bool)
     poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
     if len(P) == 0 or len(poses) == 0:
         return vis
-    tree = cKDTree(P)
+    tree = cKDTree(P) if tree is None else tree
     if gt_spacing_m is None:
         sample = P[np.random.default_rng(0).choice(len(P), size=min(len(P), 2000), replace=False)]
         gt_spacing_m = float(np.median(tree.query(sample, k=2)[0][:, 1]))
@@ -356,7 +358,8 @@ def _ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None, gt_voxel
     if N is not None and len(N) != len(G):
         raise ValueError(f"ground truth has {len(G)} points but {len(N)} normals")
     ok = np.isfinite(G).all(axis=1) & (True if N is None else np.isfinite(N).all(axis=1))
-    G, N = G[ok], (None if N is None else N[ok])
+    if not ok.all():                 # no copy of a scan of millions of points that needs none
+        G, N = G[ok], (None if N is None else N[ok])
     if len(G) == 0:
         raise ValueError("ground-truth cloud has no points")
     if gt_voxel_size:
@@ -366,12 +369,15 @@ def _ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None, gt_voxel
         pcd = pcd.voxel_down_sample(float(gt_voxel_size))
         G, N = np.asarray(pcd.points), (np.asarray(pcd.normals) if N is not None else None)
     if N is not None:
-        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+        norm = np.linalg.norm(N, axis=1, keepdims=True)
+        if not np.allclose(norm, 1.0, atol=1e-6):       # a scan's normals are mostly unit already: no copy
+            N = N / np.maximum(norm, 1e-12)
     return _Surface(G, N, gt_mesh)
 
 
-def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range: float):
-    """(GT observed mask or None, crop name, range or None, camera positions in the GT frame or None)."""
+def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range: float, tree=None):
+    """(GT observed mask or None, crop name, range or None, camera positions in the GT frame or None);
+    `tree`: the cKDTree of G."""
     if poses is not None:
         poses = np.einsum("ij,njk->nik", T, np.asarray(poses, float).reshape(-1, 4, 4))
     pos = None
@@ -380,7 +386,7 @@ def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range:
     elif poses is not None:
         pos = poses[:, :3, 3]
     if poses is not None and camera is not None:
-        return visibility_mask(G, poses, camera, max_range), "visibility", float(max_range), pos
+        return visibility_mask(G, poses, camera, max_range, tree=tree), "visibility", float(max_range), pos
     if pos is not None:
         return observed_mask(G, pos, max_range), "distance", float(max_range), pos
     return None, "none", None, None
@@ -432,7 +438,7 @@ def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: n
     P = transform_points(T, P[np.isfinite(P).all(axis=1)])
     gt = _ground_truth(gt_points, gt_normals, gt_voxel_size, gt_mesh)
     G = gt.points
-    obs, crop, rng, pos = _observed(G, T, observed_positions, observed_poses, camera, max_range)
+    obs, crop, rng, pos = _observed(G, T, observed_positions, observed_poses, camera, max_range, gt.tree)
     G_obs = G if obs is None else G[obs]
     if len(G_obs) == 0:
         log.warning("no ground-truth point is observed (%s crop, %.1f m): completeness is undefined", crop, max_range)
