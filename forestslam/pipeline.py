@@ -736,7 +736,6 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
         fused = _fuse_maps(cfg, st, inputs.seq, best, kf_poses_by_name, cam_traj)
         state.time("map_fusion_ms", (time.perf_counter() - t0) * 1e3)
     slam_s = time.perf_counter() - t_start          # the SLAM result is complete: evaluation and outputs follow
-    # with the tracking process: the larger of this process's peak and both processes' while tracking
     metrics.peak_rss_slam_mb = _peak_rss_mb(state)
     if gt is not None:
         _evaluate_trajectories(cfg, gt, cam_traj, st, state, T_left_rect, metrics)

@@ -76,10 +76,8 @@ def test_vocabulary_command_trains_from_bags_and_keeps_an_existing_file(tmp_path
 
 
 def test_peer_blur_reaches_orbslam3_like_the_run(tmp_path, capsys, monkeypatch):
-    from forestslam.datasets.synth import synthesize
-
-    res = synthesize(tmp_path / "seq", "b", frames=4, trajectory="loop", seed=3, scale=0.5, progress=False,
-                     still_s=0.0, map_spacing=0.2, map_radius=6.0)
+    bag = tmp_path / "x.bag"
+    bag.write_bytes(b"")                                                 # never opened: the runner is a stand-in
     seen = {}
 
     def fake(bag, out, **kw):
@@ -88,7 +86,7 @@ def test_peer_blur_reaches_orbslam3_like_the_run(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(peer, "available", lambda: None)
     monkeypatch.setattr(peer, "run_orbslam3", fake)
-    assert main(["peer", "orbslam3", "--bag", str(res["bag"]), "--out", str(tmp_path / "o"), "--blur", "10",
+    assert main(["peer", "orbslam3", "--bag", str(bag), "--out", str(tmp_path / "o"), "--blur", "10",
                  "--max-frames", "3"]) == 2
     assert seen["degradation"]["blur_kernel"] == 10 and seen["dataset"]["max_frames"] == 3
     assert "stop here" in capsys.readouterr().err and not (tmp_path / "o").exists()
