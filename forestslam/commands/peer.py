@@ -1,5 +1,6 @@
 """`forest-slam peer orbslam3`: run another SLAM system on a sequence with our reader and rectification,
-writing its trajectory as TUM for `forest-slam compare` (see forestslam/peers)."""
+writing its trajectories as TUM for `forest-slam compare` (see forestslam/peers); `forest-slam peer
+orbslam3-vocab`: the ORB vocabulary it needs, trained from sequences."""
 
 from __future__ import annotations
 
@@ -10,9 +11,9 @@ from pathlib import Path
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("peer", help="run another SLAM system (ORB-SLAM3) on a sequence, for `compare`",
                        description="Run a peer system on the rectified pairs of a sequence and write its "
-                                   "trajectory (TUM, left camera) into --out.")
+                                   "online and final trajectories (TUM, left camera) into --out.")
     s = p.add_subparsers(dest="peer", metavar="SYSTEM")
-    o = s.add_parser("orbslam3", help="ORB-SLAM3 stereo through pyorbslam3 (GPL-3.0; installed separately)")
+    o = s.add_parser("orbslam3", help="ORB-SLAM3 stereo through pyorbslam3 (GPL-3.0; `make peers`)")
     o.add_argument("--bag", "-b", type=Path, required=True, help="ROS1/ROS2 bag or image folder")
     o.add_argument("--out", "-o", type=Path, required=True,
                    help="output folder (written when complete; an earlier one there is refused)")
