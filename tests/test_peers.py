@@ -48,6 +48,10 @@ def test_orbslam3_stereo_run_gives_a_trajectory(tmp_path, capsys):
     gt = Trajectory.read_tum(out / peer.GT_FILE)
     from forestslam.evaluation.trajectory import evaluate
 
+    import json
+
+    info = json.loads((out / peer.INFO_FILE).read_text())             # what the run printed, for benchmarks
+    assert info["frames"] == 16 and info["fps"] > 0 and sum(info["states"].values()) == 16
     for name in (peer.TRAJECTORY_FILE, peer.ONLINE_FILE):          # final and online, both in our world
         est = Trajectory.read_tum(out / name)
         assert len(est) >= 12 and est.frame == "left_camera"

@@ -13,12 +13,16 @@ with --set eval.compare_ba=true (it runs a second back end).
     .venv/bin/python tools/bench_pipeline.py --features orb+bf aliked+lightglue --scales 0.5 1.0
     .venv/bin/python tools/bench_pipeline.py --bag data/loop800.bag --set odometry.between_keyframes=match
     .venv/bin/python tools/bench_pipeline.py --frames 360 --conditions sharp exposure sway both --seeds 21 22 23
+    .venv/bin/python tools/bench_pipeline.py --features aliked+lightglue orb+bf --peers   # and ORB-SLAM3
 
 Sequences are rendered once into --data (`forest-slam synth`) and reused; with --conditions, one
 loop per (condition, seed): sharp, exposure (--exposure-jitter 0.2), sway (--sway 0.3) or both, and
 a second table gives each condition's mean ATE over the seeds. Each run is its own
 process (peak RSS is that process's), writing into --out/<sequence>-<features>-<scale>.
-Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone.
+Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone. --peers adds a row
+of ORB-SLAM3 stereo (`forest-slam peer orbslam3`, pyorbslam3: `make peers`) on each sequence: its
+frames/s over its tracking loop (local mapping and loop closing in its own threads), its online
+trajectory in the odometry column and its final one in the SLAM column.
 """
 
 from __future__ import annotations
@@ -103,6 +107,28 @@ def run_one(bag: Path, out: Path, features: str, overrides: list[str]) -> tuple[
     return json.loads((out / "metrics.json").read_text()), wall
 
 
+def run_peer(bag: Path, out: Path) -> dict:
+    """ORB-SLAM3 on `bag` into `out` (its own process): a row like `row`'s."""
+    from forestslam.datasets.trajectory import Trajectory
+    from forestslam.evaluation.trajectory import evaluate
+    from forestslam.peers import orbslam3 as peer
+
+    if out.exists():
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    subprocess.run(forest_slam() + ["peer", "orbslam3", "--bag", str(bag), "--out", str(out)], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    info = json.loads((out / peer.INFO_FILE).read_text())
+    r = {"features": "orbslam3", "frames": info["frames"], "slam_fps": info["fps"], "fps": info["frames"] / wall,
+         "wall_s": wall, "track": (info["track_ms_median"], None)}
+    gt = Trajectory.read_tum(out / peer.GT_FILE) if (out / peer.GT_FILE).is_file() else None
+    for key, name in (("ate_odometry_m", peer.ONLINE_FILE), ("ate_slam_m", peer.TRAJECTORY_FILE)):
+        if gt is not None and (out / name).is_file():
+            r[key] = evaluate(Trajectory.read_tum(out / name), gt, segment_m=1.0).ate_rmse_m   # ATE only
+    return r
+
+
 def row(name: str, features: str, m: dict, wall: float, fps_camera: float) -> dict:
     t = m.get("timings", {})
     r = {"sequence": name, "features": features, "frames": m.get("frames"), "keyframes": m.get("keyframes"),
@@ -156,9 +182,15 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("out/bench/runs"))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
+    p.add_argument("--peers", action="store_true", help="also ORB-SLAM3 stereo on each sequence (make peers)")
     args = p.parse_args()
 
     args.data.mkdir(parents=True, exist_ok=True)
+    if args.peers:
+        from forestslam.peers.orbslam3 import available
+
+        if why := available():
+            p.error(why)
     rows = []
     for name, bag, condition, seed in planned_sequences(args):
         meta_file = bag.with_name(bag.stem + ".meta.json")
@@ -169,6 +201,12 @@ def main() -> int:
             rows.append({**row(name, features, m, wall, fps_camera), "condition": condition, "seed": seed})
             print(f"{name} {features}: {fmt(rows[-1]['slam_fps'], 2)} frames/s to the map "
                   f"({rows[-1]['fps']:.2f} for the whole run), ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
+                  file=sys.stderr)
+        if args.peers:
+            r = run_peer(bag, args.out / f"{name}-orbslam3")
+            rows.append({**r, "sequence": name, "rt_factor": r["slam_fps"] / fps_camera, "condition": condition,
+                         "seed": seed})
+            print(f"{name} orbslam3: {rows[-1]['slam_fps']:.2f} frames/s, ATE final {fmt(r.get('ate_slam_m'), 4)} m",
                   file=sys.stderr)
     print(table(rows))
     if args.conditions:

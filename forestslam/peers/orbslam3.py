@@ -29,6 +29,7 @@ TRAJECTORY_FILE = "trajectory_orbslam3.tum"            # final: after ORB-SLAM3'
 ONLINE_FILE = "trajectory_orbslam3_online.tum"          # each frame's pose as tracking returned it
 GT_FILE = "ground_truth_left_camera.tum"
 LOG_FILE = "orbslam3.log"
+INFO_FILE = "orbslam3.json"                             # frames, states, frames/s, vocabulary of the run
 
 
 def available() -> str | None:
@@ -306,5 +307,11 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
     if seq.ground_truth is not None:
         gt_path = out / GT_FILE
         seq.ground_truth.write_tum(gt_path)
-    return PeerResult(out / TRAJECTORY_FILE, online, gt_path, vocab_note, int(info["frames"]), dict(info["states"]),
-                      float(info["wall_s"]), info["track_ms_median"])
+    res = PeerResult(out / TRAJECTORY_FILE, online, gt_path, vocab_note, int(info["frames"]), dict(info["states"]),
+                     float(info["wall_s"]), info["track_ms_median"])
+    import json
+
+    write_text_atomic(out / INFO_FILE, json.dumps({"frames": res.frames, "states": res.states, "wall_s": res.wall_s,
+                                                   "fps": res.fps, "track_ms_median": res.track_ms_median,
+                                                   "vocabulary": res.vocabulary}, indent=2) + "\n")
+    return res
