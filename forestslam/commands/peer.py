@@ -93,8 +93,6 @@ def run_orbslam3(args: argparse.Namespace) -> int:
 
 def train_vocab(args: argparse.Namespace) -> int:
     """ORB descriptors of every --step-th rectified left image of each sequence -> a DBoW2 text vocabulary."""
-    import cv2
-
     from forestslam.config import load_config
     from forestslam.errors import UserError
     from forestslam.peers import orbslam3 as peer
@@ -109,14 +107,11 @@ def train_vocab(args: argparse.Namespace) -> int:
         if not bag.exists():
             raise UserError(f"sequence not found: {bag}")
     cfg = load_config(args.config, list(args.set or []))
-    orb = cv2.ORB_create(args.orb_features)
     descs = []
     for bag in args.bags:
         seq = peer.open_sequence_for_peer(bag, cfg.dataset.model_dump(),
                                           None if cfg.calibration is None else cfg.calibration.model_dump())
-        for frame in seq:
-            if frame.index % args.step == 0:
-                descs.append(orb.detectAndCompute(peer.grey(seq.calibration.rectify(frame).left), None)[1])
+        descs += peer.sequence_descriptors(seq, args.step, args.orb_features)
     n_words = peer.train_vocabulary(descs, args.out, k=args.k, levels=args.levels)
     print(f"vocabulary: {args.out}: {n_words} words (k={args.k}, {args.levels} levels) from the ORB features "
           f"of {len(descs)} images of {len(args.bags)} sequence(s)")

@@ -183,6 +183,15 @@ def open_sequence_for_peer(bag: Path, dataset: dict, calibration: dict | None):
     return seq
 
 
+def sequence_descriptors(seq, step: int, n_features: int) -> list[np.ndarray]:
+    """ORB descriptors (up to `n_features` an image) of every `step`-th rectified left image, for a vocabulary."""
+    import cv2
+
+    orb = cv2.ORB_create(n_features)
+    return [orb.detectAndCompute(grey(seq.calibration.rectify(frame).left), None)[1]
+            for frame in seq if frame.index % step == 0]
+
+
 def grey(img: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -265,14 +274,7 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
     if vocab is not None:
         vocab_note = f"given ({vocab})"
     else:
-        import cv2
-
-        orb = cv2.ORB_create(n_features)
-        step = max(1, len(seq) // max(1, vocab_images))
-        descs = []
-        for frame in seq:
-            if frame.index % step == 0:
-                descs.append(orb.detectAndCompute(grey(seq.calibration.rectify(frame).left), None)[1])
+        descs = sequence_descriptors(seq, max(1, len(seq) // max(1, vocab_images)), n_features)
         vocab = out / "orb_vocabulary.txt"
         n_words = train_vocabulary(descs, vocab)
         vocab_note = f"trained here from {len(descs)} images of the sequence ({n_words} words; not ORBvoc.txt)"
@@ -280,8 +282,8 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
     settings = out / "orbslam3_settings.yaml"
     from frontend.io import write_text_atomic
 
-    dt = np.diff(seq.stamps)
-    fps = float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else 10.0   # keyframe spacing is in frames
+    dt = float(np.median(np.diff(seq.stamps))) if len(seq) > 1 else 0.0
+    fps = 1.0 / dt if dt > 0 else 10.0             # ORB-SLAM3 spaces its keyframes in frames of this rate
     write_text_atomic(settings, settings_yaml(cam, n_features=n_features, fps=fps))
     raw, raw_online = out / ".orbslam3_raw.tum", out / ".orbslam3_online_raw.tum"
     ctx = mp.get_context("spawn")
