@@ -12,6 +12,7 @@ ORB-SLAM3 runs in a child process: a crash inside it becomes an error message, n
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing as mp
 import os
@@ -311,8 +312,6 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
         seq.ground_truth.write_tum(gt_path)
     res = PeerResult(out / TRAJECTORY_FILE, online, gt_path, vocab_note, int(info["frames"]), dict(info["states"]),
                      float(info["wall_s"]), info["track_ms_median"])
-    import json
-
     write_text_atomic(out / INFO_FILE, json.dumps({"frames": res.frames, "states": res.states, "wall_s": res.wall_s,
                                                    "fps": res.fps, "track_ms_median": res.track_ms_median,
                                                    "vocabulary": res.vocabulary}, indent=2) + "\n")
