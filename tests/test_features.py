@@ -10,35 +10,16 @@ import torch
 
 from frontend.config import FeaturesConfig
 from frontend.features import FeatureFrontendError, available, create_frontend, register
+from forestslam.testing.textures import SHIFT, shifted_crops, textured_rgb
 from frontend.features.base import FeatureFrontend, RawFeatures, rescale_keypoints, resize_long_side
 from frontend.types import Features, Matches
 
 torch.set_num_threads(1)
 
-SHIFT = (7.0, 4.0)   # the second crop starts this many pixels right and down of the first
-
-
-def textured_rgb(seed: int = 0, w: int = 320, h: int = 200) -> np.ndarray:
-    """Smooth random texture (blobs at several scales), RGB uint8."""
-    rng = np.random.default_rng(seed)
-    chans = []
-    for _ in range(3):
-        acc = np.zeros((h, w), np.float32)
-        for cell, weight in ((24, 1.0), (8, 0.7), (3, 0.4)):
-            small = rng.random((h // cell + 2, w // cell + 2)).astype(np.float32)
-            acc += weight * cv2.resize(small, (w + 2 * cell, h + 2 * cell), interpolation=cv2.INTER_CUBIC)[cell:cell + h, cell:cell + w]
-        acc = (acc - acc.min()) / (acc.max() - acc.min())
-        chans.append((acc * 255).astype(np.uint8))
-    return np.dstack(chans)
-
 
 @pytest.fixture(scope="module")
 def crops():
-    img = textured_rgb()
-    dx, dy = int(SHIFT[0]), int(SHIFT[1])
-    a = img[20:170, 30:270].copy()                         # 240 x 150
-    b = img[20 + dy:170 + dy, 30 + dx:270 + dx].copy()
-    return a, b
+    return shifted_crops()
 
 
 def _shift_error(f0: Features, f1: Features, m: Matches) -> np.ndarray:
