@@ -99,8 +99,8 @@ class Backend:
         candidates = {lm for k in window for lm in self.tracks.landmarks_of_keyframe(k)}
         local_bundle_adjustment(self.tracks, self._poses, window, self._gauge_kf, list(self._betweens.values()),
                                 self.models, stats)
-        if self.cfg.odometry_factors == "guard":
-            beyond = [k for k in window if self._link_chi2(k) > GUARD_CHI2]
+        if self.cfg.odometry_factors in ("guard", "blurred"):
+            beyond = [k for k in window if self._link_chi2(k) > GUARD_CHI2 and self._guarded(k)]
             if added := self._odometry_factors(beyond):
                 stats.between_added += added
                 local_bundle_adjustment(self.tracks, self._poses, window, self._gauge_kf,
@@ -163,6 +163,13 @@ class Backend:
         P = np.asarray(st.points_c, float).reshape(-1, 3).copy()
         P[~np.asarray(st.valid, bool).reshape(-1)] = np.nan
         self._last_points = (kf.id, P)
+
+    def _guarded(self, k: int) -> bool:
+        """May the guard act on keyframe k's link? Always in "guard" mode; in "blurred" mode only
+        where k or its previous keyframe read motion blur (their disparities weigh less)."""
+        if self.cfg.odometry_factors == "guard":
+            return True
+        return self.models.is_blurred(k) or (k in self._prev and self.models.is_blurred(self._prev[k][0]))
 
     def _odometry_factors(self, keyframes: list[int]) -> int:
         """A between factor with the front end's own uncertainty (`_odo_info`, times

@@ -90,6 +90,10 @@ class FactorModels:
         """Keyframes whose stereo observations got a looser right-image sigma for their blur."""
         return len(self._right_sigma)
 
+    def is_blurred(self, kf_id: int) -> bool:
+        """Did keyframe `kf_id` read motion blur enough to loosen its right-image sigma?"""
+        return kf_id in self._right_sigma
+
     def right_sigma(self, kf_id: int) -> float:
         """Sigma (px) of the right-image coordinate uR of keyframe `kf_id`'s stereo observations."""
         return self._right_sigma.get(kf_id, self.cfg.pixel_sigma)

@@ -182,6 +182,28 @@ def test_the_guard_acting_holds_ba_to_the_front_end_where_they_disagree():
     assert all(np.array_equal(runs[0].keyframe_poses()[k], T) for k, T in runs[1].keyframe_poses().items())
 
 
+def test_the_guard_in_blurred_mode_acts_only_on_links_that_touch_a_blurred_keyframe():
+    # keyframes 1, 5, 9, 13 read 10 px of row blur and have biased disparities (kept at the default
+    # cap): "blurred" may add between factors only on links ending at them or starting from them
+    rng, poses, pts, _ = _scene(n_kf=16, n_pts=500, seed=3)
+    seq = make_sequence(poses, pts, CAM, rng, pixel_noise=0.2)               # front end = truth
+    _blurred_disparities(seq, every=4, bias_px=1.5)
+    blurred = {kf.id for kf in seq.keyframes if kf.blur is not None}
+    assert blurred == {1, 5, 9, 13}
+    off, _ = _run(seq, BackendConfig(), global_opt=False)
+    on, _ = _run(seq, BackendConfig(odometry_factors="blurred"), global_opt=False)
+    links = set(on._betweens) - set(off._betweens)                 # those the guard added
+    assert links and all(k in blurred or k - 1 in blurred for k in links)
+    assert _max_errors(poses, on.keyframe_poses())[0] <= _max_errors(poses, off.keyframe_poses())[0]
+    # the same bias without a blur reading: nothing is guarded, the poses are those of "off"
+    for kf in seq.keyframes:
+        kf.blur = None
+    off, _ = _run(seq, BackendConfig(), global_opt=False)
+    on, _ = _run(seq, BackendConfig(odometry_factors="blurred"), global_opt=False)
+    assert off.metrics()["ba_vs_odometry"]["beyond"] > 0 and set(on._betweens) == set(off._betweens)
+    assert all(np.array_equal(off.keyframe_poses()[k], T) for k, T in on.keyframe_poses().items())
+
+
 def test_robust_kernel_and_outlier_removal_survive_ten_percent_gross_outliers():
     rng, poses, pts, fe = _scene(seed=1)
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, outlier_fraction=0.10)
