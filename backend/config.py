@@ -31,8 +31,9 @@ class BackendConfig(BaseModel):
     min_observations_between: int = 20          # fewer shared landmarks -> add an odometry between factor
     odometry_sigma_rot_deg: float = Field(1.0, gt=0)
     odometry_sigma_trans_m: float = Field(0.05, gt=0)
-    # "guard": links BA leaves beyond the front end's uncertainty get a between factor with it; off: costs sharp runs
-    odometry_factors: Literal["off", "blurred", "guard", "all"] = "off"   # 13-43 % ATE (docs/experiments.md "Heavy blur")
+    # "guard": links BA leaves beyond the front end's uncertainty get a between factor with it (costs sharp runs
+    # 13-43 % ATE); "blurred": only links touching a blurred keyframe, where BA alone went above the odometry (docs)
+    odometry_factors: Literal["off", "blurred", "guard", "all"] = "blurred"
     odometry_information_scale: float = Field(0.25, gt=0)     # pose_information is about twice too confident
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
     # LM stops below this relative error decrease; 1e-3 halves the cost but costs BA accuracy on loop2000

@@ -190,16 +190,16 @@ def test_the_guard_in_blurred_mode_acts_only_on_links_that_touch_a_blurred_keyfr
     _blurred_disparities(seq, every=4, bias_px=1.5)
     blurred = {kf.id for kf in seq.keyframes if kf.blur is not None}
     assert blurred == {1, 5, 9, 13}
-    off, _ = _run(seq, BackendConfig(), global_opt=False)
-    on, _ = _run(seq, BackendConfig(odometry_factors="blurred"), global_opt=False)
+    off, _ = _run(seq, BackendConfig(odometry_factors="off"), global_opt=False)
+    on, _ = _run(seq, BackendConfig(), global_opt=False)            # the default
     links = set(on._betweens) - set(off._betweens)                 # those the guard added
     assert links and all(k in blurred or k - 1 in blurred for k in links)
     assert _max_errors(poses, on.keyframe_poses())[0] <= _max_errors(poses, off.keyframe_poses())[0]
     # the same bias without a blur reading: nothing is guarded, the poses are those of "off"
     for kf in seq.keyframes:
         kf.blur = None
-    off, _ = _run(seq, BackendConfig(), global_opt=False)
-    on, _ = _run(seq, BackendConfig(odometry_factors="blurred"), global_opt=False)
+    off, _ = _run(seq, BackendConfig(odometry_factors="off"), global_opt=False)
+    on, _ = _run(seq, BackendConfig(), global_opt=False)            # the default
     assert off.metrics()["ba_vs_odometry"]["beyond"] > 0 and set(on._betweens) == set(off._betweens)
     assert all(np.array_equal(off.keyframe_poses()[k], T) for k, T in on.keyframe_poses().items())
 
