@@ -26,8 +26,8 @@ class FeaturesConfig(_Strict):
     preset: str | None = None               # e.g. "outdoor_recommended" for superpoint+superglue
     weights_dir: str | None = None          # else $FORESTSLAM_WEIGHTS, else ~/.cache/forestslam/weights
     device: str = "auto"                    # auto | cpu | cuda
-    # ALIKED's dense network: auto = OpenVINO on the CPU when installed (1.5x faster than torch, same outputs)
-    runtime: Literal["auto", "torch", "openvino"] = "auto"
+    # ALIKED's dense network; openvino: same outputs, 15 % faster runs at 960x600 but 10 % slower at 480x300, more memory
+    runtime: Literal["torch", "openvino"] = "torch"
     resize_max: int | None = None           # downscale the long side before extraction (None = full)
 
 

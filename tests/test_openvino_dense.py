@@ -29,7 +29,8 @@ def cache(tmp_path_factory):
 def pair(cache):
     ref = create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu", runtime="torch"))
     ov = create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu", runtime="openvino"))
-    assert ref._dense is None and ov._dense is not None
+    assert not ref.uses_openvino and ov.uses_openvino
+    assert ov._dense is None, "OpenVINO is loaded at the first extraction, not before"
     return ref, ov
 
 
@@ -41,7 +42,7 @@ def test_dense_maps_equal_torch_at_any_size(pair):
         x = _images_to_tensor([textured_rgb(seed=b, w=w, h=h) for b in range(batch)], "cpu")
         with torch.inference_mode():
             fmap, smap = ref._aliked.extract_dense_map(x.contiguous(memory_format=torch.channels_last))
-        f_ov, s_ov = ov._dense(x.numpy())
+        f_ov, s_ov = ov.dense_map(x)
         assert f_ov.shape == fmap.shape and s_ov.shape == (batch, h, w)
         np.testing.assert_allclose(s_ov, smap[:, 0].numpy(), atol=1e-5)
         np.testing.assert_allclose(f_ov.numpy(), fmap.numpy(), atol=1e-5)
@@ -63,6 +64,7 @@ def test_keypoints_and_matches_equal_torch(pair):
 
 
 def test_the_converted_model_is_kept_and_read_back(pair, cache, monkeypatch):
+    pair[1].extract(textured_rgb(w=96, h=64))          # converts, unless an earlier test did
     kept = list(cache.glob("openvino/*/model.xml"))
     assert len(kept) == 1 and kept[0].with_suffix(".bin").stat().st_size > 1e6
     assert not list(cache.glob("openvino/.*")), "no temporary folder is left behind"
@@ -72,14 +74,14 @@ def test_the_converted_model_is_kept_and_read_back(pair, cache, monkeypatch):
 
     monkeypatch.setattr(openvino_dense.OpenVinoDenseMap, "_convert", convert_again)
     again = create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu", runtime="openvino"))
+    again.extract(textured_rgb(w=96, h=64))
     assert again._dense is not None
 
 
-def test_auto_is_openvino_on_the_cpu_and_errors_are_clear(cache, monkeypatch):
-    assert create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu"))._dense is not None
+def test_torch_by_default_and_errors_are_clear(cache, monkeypatch):
+    assert not create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu")).uses_openvino
     monkeypatch.setattr(openvino_dense, "openvino_available", lambda: False)
-    assert create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu"))._dense is None
     with pytest.raises(FeatureFrontendError, match="needs the openvino package"):
         create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu", runtime="openvino"))
     with pytest.raises(ValueError, match="runtime"):
-        FeaturesConfig(runtime="onnx")
+        FeaturesConfig(runtime="auto")

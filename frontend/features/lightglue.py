@@ -175,27 +175,39 @@ class AlikedLightGlue(_LightGlueMatcher):
             return ALIKED(model_name=c.model_name).to(memory_format=torch.channels_last)
 
         self._aliked = cached_model(f"aliked:{c.model_name}:channels_last", weights, device, build)
-        self._dense = self._dense_runtime(c, weights)
+        self._weights = weights
+        self.uses_openvino = self._wants_openvino(c)
+        self._dense = None      # built at the first extraction: a process that only matches never loads it
         th = float(c.keypoint_threshold)
         # the detection head of ALIKED (no weights): aliked_keypoints, DKD's arguments
         self._detect_args = dict(radius=int(c.nms_radius), threshold=th, n_limit=int(c.max_keypoints),
                                  top_k=-1 if th > 0 else int(c.max_keypoints),
                                  n_min=min(int(c.min_keypoints or 0), int(c.max_keypoints)))
 
-    def _dense_runtime(self, c, weights: Path):
-        """OpenVINO's dense network where `runtime` asks for it (auto: on the CPU when installed), else None."""
-        from frontend.features.openvino_dense import OpenVinoDenseMap, openvino_available
+    def _wants_openvino(self, c) -> bool:
+        """Does `runtime` ask for OpenVINO's dense network (it runs on the CPU)?"""
+        from frontend.features.openvino_dense import openvino_available
 
-        runtime = getattr(c, "runtime", "auto")
-        if runtime == "torch" or (runtime == "auto" and (self.device != "cpu" or not openvino_available())):
-            return None
+        if getattr(c, "runtime", "torch") != "openvino":
+            return False
         if self.device != "cpu":
             raise FeatureFrontendError(f"features.runtime=openvino runs on the CPU, but features.device is {self.device}")
         if not openvino_available():
             raise FeatureFrontendError("features.runtime=openvino needs the openvino package (pip install openvino)")
-        import torch
+        return True
 
-        return OpenVinoDenseMap(self._aliked, c.model_name, weights, threads=torch.get_num_threads())
+    def dense_map(self, x):
+        """ALIKED's (feature map, score maps B x H x W numpy) of B x 3 x H x W images, by the runtime chosen."""
+        if not self.uses_openvino:
+            feature_map, score_map = self._aliked.extract_dense_map(x)
+            return feature_map, score_map[:, 0].float().cpu().numpy()     # one host copy per image
+        if self._dense is None:
+            import torch
+            from frontend.features.openvino_dense import OpenVinoDenseMap
+
+            self._dense = OpenVinoDenseMap(self._aliked, self.conf.model_name, self._weights,
+                                           threads=torch.get_num_threads())
+        return self._dense(x.numpy())
 
     def _detect(self, images: list[np.ndarray]) -> list[RawFeatures]:
         import torch
@@ -203,11 +215,7 @@ class AlikedLightGlue(_LightGlueMatcher):
         x = _images_to_tensor(images, self.device).contiguous(memory_format=torch.channels_last)  # B x 3 x H x W
         h, w = x.shape[-2:]
         with torch.inference_mode():
-            if self._dense is not None:
-                feature_map, maps = self._dense(x.numpy())
-            else:
-                feature_map, score_map = self._aliked.extract_dense_map(x)
-                maps = score_map[:, 0].float().cpu().numpy()   # one host copy per image
+            feature_map, maps = self.dense_map(x)
             found = [aliked_keypoints(m, **self._detect_args) for m in maps]
             wh = torch.tensor([w - 1, h - 1], dtype=torch.float32, device=x.device)
             kpts = [torch.from_numpy(uv).to(x.device) / wh * 2 - 1 for uv, _ in found]   # [-1, 1], as DKD

@@ -1,6 +1,9 @@
 """ALIKED's dense network (`extract_dense_map`: encoder, feature aggregation, score head) run by
-OpenVINO on the CPU, 1.5-1.7x faster than torch on two cores, outputs equal to 1e-5
-(tests/test_openvino_dense.py); the keypoint head and the descriptor head stay where they are.
+OpenVINO on the CPU (`features.runtime: openvino`), outputs equal to torch's to 1e-5
+(tests/test_openvino_dense.py); the keypoint head and the descriptor head stay in torch. Alone
+it is 1.6x faster than torch on two cores at 480x300; in a whole run, beside the back end, it
+slows the stages around it (480x300: 10 % fewer frames/s) and gains at 960x600 (15 % more), for
+0.4-1.1 GB more memory (docs/experiments.md), so torch is the default.
 
 OpenVINO converts the torch module itself (its deformable convolutions included, which the ONNX
 exporter refuses), with the image size left open; the conversion takes a few seconds, so the
