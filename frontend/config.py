@@ -19,7 +19,7 @@ class FeaturesConfig(_Strict):
     max_keypoints: int = Field(1024, gt=0)  # ORB: nfeatures
     nms_radius: int | None = None           # SuperPoint (4) / ALIKED (2) / DISK (window 2r+1) NMS radius
     keypoint_threshold: float | None = None  # SuperPoint 0.005, ALIKED 0.2 (<= 0: top max_keypoints), DISK 0
-    min_keypoints: int | None = Field(None, ge=0)  # ALIKED: fewer above the threshold -> the best this many
+    min_keypoints: int | None = Field(None, ge=0)  # ALIKED, ORB: fewer pass the threshold -> a lower one (blur)
     match_threshold: float | None = None    # SuperGlue 0.2 / LightGlue 0.1 filter; ORB minimum confidence (0)
     sinkhorn_iterations: int = 20           # SuperGlue
     superglue_weights: Literal["outdoor", "indoor"] = "outdoor"

@@ -88,6 +88,19 @@ def test_orb_bf_recovers_the_shift(crops):
         assert np.median(m.confidence[err < 1]) > np.median(m.confidence[err > 5])
 
 
+def test_orb_detects_again_at_the_low_fast_threshold_when_blur_leaves_too_few_keypoints():
+    from frontend.degrade import motion_blur
+
+    img = textured_rgb(seed=2, w=480, h=300)
+    sharp, blurred = img, motion_blur(img, 20)
+    plain = create_frontend(FeaturesConfig(name="orb+bf", min_keypoints=0))
+    floor = create_frontend(FeaturesConfig(name="orb+bf"))          # the default floor, 256
+    assert len(plain.extract(sharp)) >= 256
+    np.testing.assert_array_equal(floor.extract(sharp).keypoints_uv, plain.extract(sharp).keypoints_uv)
+    few, more = plain.extract(blurred), floor.extract(blurred)
+    assert len(few) < 256 < len(more)
+
+
 def test_aliked_lightglue_recovers_the_shift_and_batches_the_pair(crops):
     a, b = crops
     fe = create_frontend(FeaturesConfig(name="aliked+lightglue", device="cpu"))

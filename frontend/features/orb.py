@@ -25,21 +25,29 @@ class OrbBruteForce(FeatureFrontend):
         "n_levels": 8,
         "edge_threshold": 31,
         "fast_threshold": 20,
+        # fewer keypoints than min_keypoints at fast_threshold (480x300: 2-43 at K = 20 blur, 608-977
+        # sharp): detect again at min_fast_threshold, as ORB-SLAM3 falls back from FAST 20 to 7
+        "min_keypoints": 256,
+        "min_fast_threshold": 7,
         "match_threshold": 0.0,     # minimum confidence kept (0: every cross-checked match)
     }
 
     def __init__(self, name, conf, device) -> None:
         super().__init__(name, conf, device)
         c = self.conf
-        self._orb = cv2.ORB_create(nfeatures=int(c.max_keypoints), scaleFactor=float(c.scale_factor),
-                                   nlevels=int(c.n_levels), edgeThreshold=int(c.edge_threshold),
-                                   patchSize=int(c.edge_threshold), fastThreshold=int(c.fast_threshold))
+        self._orb, self._orb_low = (
+            cv2.ORB_create(nfeatures=int(c.max_keypoints), scaleFactor=float(c.scale_factor), nlevels=int(c.n_levels),
+                           edgeThreshold=int(c.edge_threshold), patchSize=int(c.edge_threshold), fastThreshold=int(th))
+            for th in (c.fast_threshold, c.min_fast_threshold))
+        self._n_min = min(int(c.min_keypoints or 0), int(c.max_keypoints))
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
 
     def _detect(self, images: list[np.ndarray]) -> list[RawFeatures]:
         out = []
         for im in images:
             kps, desc = self._orb.detectAndCompute(im, None)
+            if len(kps) < self._n_min:
+                kps, desc = self._orb_low.detectAndCompute(im, None)
             if desc is None or not kps:
                 out.append(RawFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8),
                                        np.zeros(0, np.float32)))
