@@ -8,8 +8,9 @@ point sample; the distance to the nearest scan point (`point_to_point`, the publ
 figure, kept beside the others) counts the scan's spacing as error: a perfect map on a scan of
 5 cm spacing scores about 2 cm. Completeness is ground truth -> map over the GT points the cameras
 observed, so unvisited parts of the scan do not count: those some camera sees within `max_range`
-(visibility crop, given camera poses and intrinsics) or, more roughly, those within `max_range`
-of a camera position. Knows nothing of files or plots (see mapping.plots and `forest-slam map-eval`).
+(given camera poses and intrinsics: ray-cast against the mesh when there is one, else an
+occlusion test among the scan's own points) or, more roughly, those within `max_range` of a
+camera position. Knows nothing of files or plots (see mapping.plots and `forest-slam map-eval`).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ class MapMetrics:
     recall: dict[str, float]
     fscore: dict[str, float]
     max_range: float | None
-    crop: str = "none"                              # which GT points count for completeness: visibility | distance | none
+    crop: str = "none"                              # which GT points count for completeness: raycast | visibility | distance | none
     icp: IcpReport | None = None
     # accuracy_*, precision and fscore are measured by this distance: point_to_mesh | point_to_plane
     accuracy_method: str = "point_to_plane"
@@ -222,6 +223,19 @@ class MeshSurface:
             out[s:s + chunk] = self._scene.compute_distance(o3d.core.Tensor(q)).numpy()
         return out
 
+    def first_hit(self, origin: np.ndarray, targets: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+        """(N,) distance from `origin` (3,) along the ray towards each of `targets` (N,3) to the first
+        triangle it hits (inf where none)."""
+        Q = np.asarray(targets, dtype=float).reshape(-1, 3) - self.origin
+        o = np.asarray(origin, dtype=float).reshape(3) - self.origin
+        out = np.empty(len(Q))
+        for s in range(0, len(Q), chunk):
+            d = Q[s:s + chunk] - o
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+            rays = np.hstack([np.broadcast_to(o, d.shape), d]).astype(np.float32)
+            out[s:s + chunk] = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        return out
+
 
 def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range: float) -> np.ndarray:
     """(N,) bool: points within `max_range` of any of the (K,3) camera positions."""
@@ -232,12 +246,50 @@ def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range:
     return np.isfinite(d)
 
 
+# a scan point is seen when the ray to it hits nothing more than this before it (float32 about the
+# mesh's centre rounds to micrometres; any occluder that matters is centimetres in front)
+RAYCAST_TOLERANCE_M = 0.01
+
+
+def raycast_visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoCamera, max_range: float,
+                            mesh: MeshSurface, *, min_depth_m: float = 0.2,
+                            tree: cKDTree | None = None) -> np.ndarray:
+    """(N,) bool: scan points that some camera (poses T_w_c (K,4,4), pinhole `camera`) sees within
+    `max_range` metres, exactly: inside its image, and the ray from the camera to the point meets
+    no triangle of the scan's `mesh` more than RAYCAST_TOLERANCE_M before it. The points must lie
+    on the mesh (a scan sampled from it, as `forest-slam synth` writes them)."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    vis = np.zeros(len(P), bool)
+    poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
+    if len(P) == 0 or len(poses) == 0:
+        return vis
+    tree = cKDTree(P) if tree is None else tree
+    for T in poses:
+        idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
+        idx = idx[~vis[idx]]                      # seen from an earlier pose already
+        if len(idx) == 0:
+            continue
+        pc = transform_points(inv_T(T), P[idx])
+        front = pc[:, 2] > min_depth_m
+        idx, pc = idx[front], pc[front]
+        uv = project(camera.K, pc)
+        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & \
+                 (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
+        idx, pc = idx[inside], pc[inside]
+        if len(idx) == 0:
+            continue
+        hit = mesh.first_hit(T[:3, 3], P[idx])
+        vis[idx[hit >= np.linalg.norm(pc, axis=1) - RAYCAST_TOLERANCE_M]] = True
+    return vis
+
+
 def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoCamera, max_range: float, *,
                     downscale: int = 4, gap_m: float = 0.2, gap_rel: float = 0.02, min_depth_m: float = 0.2,
                     gt_spacing_m: float | None = None, max_splat_px: int = 6,
                     tree: cKDTree | None = None) -> np.ndarray:
     """(N,) bool: scan points that some camera (poses T_w_c (K,4,4), pinhole `camera`) sees within
-    `max_range` metres: inside its image and not hidden behind other scan points.
+    `max_range` metres: inside its image and not hidden behind other scan points. For a scan without
+    a mesh; `raycast_visibility_mask` is exact where there is one.
 
     Per pose the scan is projected at 1/`downscale` of the image resolution, each sample as a disk
     of its spacing (`gt_spacing_m`, estimated when None) so near surfaces have no holes. In each
@@ -375,9 +427,9 @@ def _ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None, gt_voxel
     return _Surface(G, N, gt_mesh)
 
 
-def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range: float, tree=None):
+def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range: float, tree=None, mesh=None):
     """(GT observed mask or None, crop name, range or None, camera positions in the GT frame or None);
-    `tree`: the cKDTree of G."""
+    `tree`: the cKDTree of G, `mesh`: its MeshSurface or None."""
     if poses is not None:
         poses = np.einsum("ij,njk->nik", T, np.asarray(poses, float).reshape(-1, 4, 4))
     pos = None
@@ -385,6 +437,8 @@ def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range:
         pos = transform_points(T, np.asarray(positions, float).reshape(-1, 3))
     elif poses is not None:
         pos = poses[:, :3, 3]
+    if poses is not None and camera is not None and mesh is not None:
+        return raycast_visibility_mask(G, poses, camera, max_range, mesh, tree=tree), "raycast", float(max_range), pos
     if poses is not None and camera is not None:
         return visibility_mask(G, poses, camera, max_range, tree=tree), "visibility", float(max_range), pos
     if pos is not None:
@@ -416,9 +470,10 @@ def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: n
 
     `T_gt_world` (4x4) maps world points (map, camera positions and poses) into the GT frame
     (identity when None). Which GT points count for completeness (`crop` in the result):
-    - `observed_poses` (K,4,4 camera poses T_w_c, world frame) with their `camera`: "visibility",
-      the points some camera sees within `max_range` (`visibility_mask`: in its image, not
-      occluded by other scan points);
+    - `observed_poses` (K,4,4 camera poses T_w_c, world frame) with their `camera`: the points
+      some camera sees within `max_range`: "raycast" with `gt_mesh` (`raycast_visibility_mask`: in
+      its image, the ray to the point meets no triangle before it), else "visibility"
+      (`visibility_mask`: in its image, not occluded by other scan points);
     - else `observed_positions` (K,3 camera positions, world frame; or the poses' positions):
       "distance", the points within `max_range` of a camera position;
     - else "none": the whole scan.
@@ -438,7 +493,7 @@ def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: n
     P = transform_points(T, P[np.isfinite(P).all(axis=1)])
     gt = _ground_truth(gt_points, gt_normals, gt_voxel_size, gt_mesh)
     G = gt.points
-    obs, crop, rng, pos = _observed(G, T, observed_positions, observed_poses, camera, max_range, gt.tree)
+    obs, crop, rng, pos = _observed(G, T, observed_positions, observed_poses, camera, max_range, gt.tree, gt.mesh)
     G_obs = G if obs is None else G[obs]
     if len(G_obs) == 0:
         log.warning("no ground-truth point is observed (%s crop, %.1f m): completeness is undefined", crop, max_range)

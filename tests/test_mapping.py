@@ -335,6 +335,42 @@ def _corridor(spacing: float = 0.05) -> np.ndarray:
 T_W_CAM = make_T(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.0, 0.0, 1.0])
 
 
+def test_raycast_visibility_is_exact_behind_a_thin_post():
+    """The corridor as triangles with a post 10 cm wide at x = 3 (under 2 px at 1/4 scale from 3 m):
+    ray-cast against the mesh, every scan point is seen exactly when the geometry says it is."""
+    from mapping.evaluate import MeshSurface, raycast_visibility_mask
+
+    quads = [[(-6, -4, 0), (14, -4, 0), (14, 4, 0), (-6, 4, 0)],           # ground
+             [(5, -1, 0), (5, 1, 0), (5, 1, 2), (5, -1, 2)],               # wall
+             [(3, -0.05, 0), (3, 0.05, 0), (3, 0.05, 2), (3, -0.05, 2)]]   # post
+    V = np.array([v for q in quads for v in q], float)
+    F = np.array([f for i in range(len(quads)) for f in ((4 * i, 4 * i + 1, 4 * i + 2), (4 * i, 4 * i + 2, 4 * i + 3))])
+    py, pz = np.meshgrid(np.arange(-0.04, 0.05, 0.02), np.arange(0.05, 2, 0.05))
+    gt = np.concatenate([_corridor(), np.c_[np.full(py.size, 3.0), py.ravel(), pz.ravel()]])
+    vis = raycast_visibility_mask(gt, T_W_CAM[None], CAM, 12.0, MeshSurface((V, F)))
+
+    x, y, z = gt.T
+    pc = transform_points(inv_T(T_W_CAM), gt)
+    u, v = CAM.fx * pc[:, 0] / pc[:, 2] + CAM.cx, CAM.fy * pc[:, 1] / pc[:, 2] + CAM.cy
+    in_view = (pc[:, 2] > 0.2) & (u >= -0.5) & (u < CAM.width - 0.5) & (v >= -0.5) & (v < CAM.height - 0.5) & \
+        (np.linalg.norm(gt - T_W_CAM[:3, 3], axis=1) <= 12.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # where the ray from the camera (0, 0, 1) crosses the planes x = 5 and x = 3
+        y5, z5, y3 = y * 5 / x, 1 + (z - 1) * 5 / x, y * 3 / x
+        behind_wall = (x > 5) & (np.abs(y5) < 1) & (z5 < 2)
+        behind_post = (x > 3) & (np.abs(y3) < 0.05)
+        border = (np.abs(x - 5) < 0.02) | (np.abs(x - 3) < 0.02) | (np.abs(np.abs(y5) - 1) < 0.01) | \
+            (np.abs(np.abs(y3) - 0.05) < 0.005) | (np.abs(u + 0.5) < 0.01) | (np.abs(u - CAM.width + 0.5) < 0.01) | \
+            (np.abs(v + 0.5) < 0.01) | (np.abs(v - CAM.height + 0.5) < 0.01)
+    expected = in_view & ~behind_wall & ~behind_post
+    assert (behind_post & in_view & (x == 5.0)).sum() >= 60           # the wall has a post's shadow to find
+    np.testing.assert_array_equal(vis[~border], expected[~border])
+    # a perfect map of what was seen: full recall under the ray-cast crop, which evaluate_map takes with a mesh
+    m = evaluate_map(gt[vis], gt, observed_poses=T_W_CAM[None], camera=CAM, max_range=12.0, gt_mesh=(V, F))
+    assert m.crop == "raycast" and m.n_gt_observed == vis.sum() and m.recall["5"] == 1.0
+    assert m.accuracy_median < 1e-4
+
+
 def test_visibility_mask_keeps_what_a_camera_sees():
     from mapping.evaluate import visibility_mask
 

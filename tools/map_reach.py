@@ -2,7 +2,8 @@
 sequence built from its SGBM disparities at ground-truth poses (every --every-th frame a keyframe),
 so the mapping settings are compared without tracking in the way; each setting's map is scored
 point-to-mesh within each --ranges of the keyframes (completeness over the scan points the
-keyframes see within that range).
+keyframes see within that range: ray-cast against the mesh, or with --visibility splat the
+occlusion test among the scan's points that a scan without a mesh gets).
 
     .venv/bin/python tools/map_reach.py --bag data/loop800.bag --every 6 --ranges 8 15 \
         --setting fusion_views=0 --setting fusion_views=8,max_depth_m=20
@@ -72,15 +73,18 @@ def main() -> int:
     ap.add_argument("--ranges", type=float, nargs="+", default=[8.0, 15.0])
     ap.add_argument("--views", type=int, default=30, help="keyframes for the visibility crop")
     ap.add_argument("--setting", action="append", default=[], help="KEY=VALUE[,KEY=VALUE] mapping settings")
+    ap.add_argument("--visibility", choices=["raycast", "splat"], default="raycast",
+                    help="which scan points the keyframes see: ray-cast against the mesh, or the scan-only test")
     a = ap.parse_args()
-    from mapping.evaluate import evaluate_map, visibility_mask
+    from mapping.evaluate import evaluate_map, raycast_visibility_mask, visibility_mask
     from mapping.fusion import read_gt
 
     kfs, camera, base = _keyframes(a.bag, a.every, a.max_frames)
     G, N, mesh = read_gt(a.bag.with_suffix(".gt_map.ply"), a.bag.with_suffix(".gt_mesh.ply"))
     poses = np.stack([T for _, _, T in kfs])
     sub = poses[np.unique(np.linspace(0, len(poses) - 1, min(a.views, len(poses))).round().astype(int))]
-    seen = {r: visibility_mask(G, sub, camera, r) for r in a.ranges}
+    seen = {r: (raycast_visibility_mask(G, sub, camera, r, mesh) if a.visibility == "raycast"
+                else visibility_mask(G, sub, camera, r)) for r in a.ranges}
     print(f"| {a.bag.stem} setting | points | " + " | ".join(
         f"{r:g} m: acc med / p90 cm | F@5 / 10 / 20 | R@10" for r in a.ranges) + " | s |")
     print("| --- " * (3 + len(a.ranges)) + "|")
