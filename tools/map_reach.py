@@ -21,9 +21,20 @@ from pathlib import Path
 import numpy as np
 
 
-def _keyframes(bag: Path, every: int, max_frames: int | None):
-    """(rectified left RGB, SGBM disparity, ground-truth pose T_w_c of the rectified left camera) of
-    every `every`-th frame, and the rectified camera."""
+def _mesh_disparity(mesh, T_w_c: np.ndarray, camera) -> np.ndarray:
+    """The disparity an exact stereo matcher would give: the mesh ray-cast through every pixel."""
+    v, u = np.mgrid[0:camera.height, 0:camera.width]
+    rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    t = mesh.first_hit(T_w_c[:3, 3], rays @ T_w_c[:3, :3].T + T_w_c[:3, 3])
+    z = t / np.linalg.norm(rays, axis=1)
+    with np.errstate(divide="ignore"):
+        return np.where(np.isfinite(z), camera.fx * camera.baseline / z, np.nan).reshape(u.shape).astype(np.float32)
+
+
+def _keyframes(bag: Path, every: int, max_frames: int | None, mesh=None):
+    """(rectified left RGB, disparity, ground-truth pose T_w_c of the rectified left camera) of
+    every `every`-th frame, and the rectified camera; the disparity is SGBM's, or the `mesh`'s
+    exact one when given."""
     import cv2
     from tqdm import tqdm
 
@@ -46,7 +57,8 @@ def _keyframes(bag: Path, every: int, max_frames: int | None):
             continue
         f = calib.rectify(frame)
         gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (f.left, f.right))
-        out.append((f.left, stereo.compute_disparity(gl, gr), poses[round(f.stamp, 6)]))
+        T = poses[round(f.stamp, 6)]
+        out.append((f.left, stereo.compute_disparity(gl, gr) if mesh is None else _mesh_disparity(mesh, T, camera), T))
     return out, camera, cfg.mapping
 
 
@@ -73,14 +85,17 @@ def main() -> int:
     ap.add_argument("--ranges", type=float, nargs="+", default=[8.0, 15.0])
     ap.add_argument("--views", type=int, default=30, help="keyframes for the visibility crop")
     ap.add_argument("--setting", action="append", default=[], help="KEY=VALUE[,KEY=VALUE] mapping settings")
+    ap.add_argument("--depth", choices=["sgbm", "mesh"], default="sgbm",
+                    help="the keyframes' disparities: SGBM's, or exact ones ray-cast from the mesh (what the "
+                         "metric gives a perfect stereo matcher)")
     ap.add_argument("--visibility", choices=["raycast", "splat"], default="raycast",
                     help="which scan points the keyframes see: ray-cast against the mesh, or the scan-only test")
     a = ap.parse_args()
     from mapping.evaluate import evaluate_map, raycast_visibility_mask, visibility_mask
     from mapping.fusion import read_gt
 
-    kfs, camera, base = _keyframes(a.bag, a.every, a.max_frames)
     G, N, mesh = read_gt(a.bag.with_suffix(".gt_map.ply"), a.bag.with_suffix(".gt_mesh.ply"))
+    kfs, camera, base = _keyframes(a.bag, a.every, a.max_frames, mesh if a.depth == "mesh" else None)
     poses = np.stack([T for _, _, T in kfs])
     sub = poses[np.unique(np.linspace(0, len(poses) - 1, min(a.views, len(poses))).round().astype(int))]
     seen = {r: (raycast_visibility_mask(G, sub, camera, r, mesh) if a.visibility == "raycast"
