@@ -121,7 +121,9 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
     invertible = np.isfinite(det_j) & (np.abs(det_j) > 1e-6)
     Jinv = np.repeat(np.eye(2)[None], n, axis=0)
     Jinv[invertible] = np.linalg.inv(J[invertible])
-    src = uv_anchor[:, None, :] + np.einsum("nij,pj->npi", Jinv, off)   # (N,P,2) anchor positions
+    # (N,P,2) anchor positions uv_anchor + Jinv @ off, the 2x2 products written out (einsum: 4x slower)
+    src = uv_anchor[:, None, :] + (Jinv[:, None, :, 0] * off[None, :, None, 0]
+                                   + Jinv[:, None, :, 1] * off[None, :, None, 1])
     T = _sample(anchor, src).reshape(n, S, S)
     Tx = 0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])
     Ty = 0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])
@@ -194,8 +196,9 @@ def _sample(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     n, m = pts.shape[:2]
     mx = pts[..., 0].astype(np.float32).reshape(n, m)
     my = pts[..., 1].astype(np.float32).reshape(n, m)
-    mx = np.nan_to_num(mx, nan=-1e6)
-    my = np.nan_to_num(my, nan=-1e6)
+    if not (np.isfinite(mx).all() and np.isfinite(my).all()):     # the common case needs no copy
+        mx = np.nan_to_num(mx, nan=-1e6)
+        my = np.nan_to_num(my, nan=-1e6)
     out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=np.nan)
     return out.astype(np.float64)
