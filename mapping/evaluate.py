@@ -246,6 +246,28 @@ def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range:
     return np.isfinite(d)
 
 
+def _points_in_front(points: np.ndarray, poses_T_w_c: np.ndarray, max_range: float, min_depth_m: float,
+                     tree: cKDTree | None):
+    """The scan as (N,3) float64, its cKDTree (`tree`, or built; None for an empty scan) and, per
+    camera pose T_w_c, (pose, indices of the scan points within `max_range` of it and more than
+    `min_depth_m` in front of it, those points in its frame)."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
+    if len(P) == 0:
+        return P, None, iter(())
+    tree = cKDTree(P) if tree is None else tree
+
+    def per_pose():
+        for T in poses:
+            idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
+            if len(idx) == 0:
+                continue
+            pc = transform_points(inv_T(T), P[idx])
+            front = pc[:, 2] > min_depth_m
+            yield T, idx[front], pc[front]
+    return P, tree, per_pose()
+
+
 # a scan point is seen when the ray to it hits nothing more than this before it (float32 about the
 # mesh's centre rounds to micrometres; any occluder that matters is centimetres in front)
 RAYCAST_TOLERANCE_M = 0.01
@@ -258,23 +280,13 @@ def raycast_visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera:
     `max_range` metres, exactly: inside its image, and the ray from the camera to the point meets
     no triangle of the scan's `mesh` more than RAYCAST_TOLERANCE_M before it. The points must lie
     on the mesh (a scan sampled from it, as `forest-slam synth` writes them)."""
-    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    P, _, in_front = _points_in_front(points, poses_T_w_c, max_range, min_depth_m, tree)
     vis = np.zeros(len(P), bool)
-    poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
-    if len(P) == 0 or len(poses) == 0:
-        return vis
-    tree = cKDTree(P) if tree is None else tree
-    for T in poses:
-        idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
-        idx = idx[~vis[idx]]                      # seen from an earlier pose already
-        if len(idx) == 0:
-            continue
-        pc = transform_points(inv_T(T), P[idx])
-        front = pc[:, 2] > min_depth_m
-        idx, pc = idx[front], pc[front]
+    for T, idx, pc in in_front:
         uv = project(camera.K, pc)
         inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & \
                  (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
+        inside &= ~vis[idx]                       # seen from an earlier pose already
         idx, pc = idx[inside], pc[inside]
         if len(idx) == 0:
             continue
@@ -301,12 +313,10 @@ def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoC
     100k scan points in range (2 shared cores). `tree`: a cKDTree of `points` already built (a scan
     of millions of points is not indexed twice).
     """
-    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    P, tree, in_front = _points_in_front(points, poses_T_w_c, max_range, min_depth_m, tree)
     vis = np.zeros(len(P), bool)
-    poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
-    if len(P) == 0 or len(poses) == 0:
+    if len(P) == 0:
         return vis
-    tree = cKDTree(P) if tree is None else tree
     if gt_spacing_m is None:
         sample = P[np.random.default_rng(0).choice(len(P), size=min(len(P), 2000), replace=False)]
         gt_spacing_m = float(np.median(tree.query(sample, k=2)[0][:, 1]))
@@ -315,14 +325,8 @@ def visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera: StereoC
     fx, fy, cx, cy = camera.fx / s, camera.fy / s, (camera.cx + 0.5) / s - 0.5, (camera.cy + 0.5) / s - 0.5
     W, H = int(np.ceil(camera.width / s)), int(np.ceil(camera.height / s))
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    for T in poses:
-        idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
-        if len(idx) == 0:
-            continue
-        pc = transform_points(inv_T(T), P[idx])
+    for T, idx, pc in in_front:
         z = pc[:, 2]
-        front = z > min_depth_m
-        idx, pc, z = idx[front], pc[front], z[front]
         uv = project(K, pc)
         uf, vf = uv[:, 0], uv[:, 1]
         u, v = np.floor(uf + 0.5).astype(np.int64), np.floor(vf + 0.5).astype(np.int64)
