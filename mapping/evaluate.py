@@ -52,6 +52,12 @@ class IcpReport:
     fscore_before: dict[str, float]
 
 
+# what each crop counts as the ground truth's observed part, in the metrics' table
+CROP_NAMES = {"raycast": "seen by a camera (ray-cast against the mesh)",
+              "visibility": "seen by a camera (occlusion among the scan's points)",
+              "distance": "near a camera", "none": "the whole scan"}
+
+
 @dataclass
 class MapMetrics:
     """Map quality against a ground-truth scan (metres). Dicts are keyed by threshold in cm ("5", "10", "20")."""
@@ -95,7 +101,8 @@ class MapMetrics:
         rows = [
             ("points (map / map evaluated / GT / GT observed)",
              f"{self.n_map} / {self.n_map_evaluated} / {self.n_gt} / {self.n_gt_observed}"),
-            ("observed region", self.crop if self.max_range is None else f"{self.crop}, {self.max_range:.1f} m"),
+            ("observed region", CROP_NAMES.get(self.crop, self.crop)
+             + ("" if self.max_range is None else f", {self.max_range:.1f} m")),
             ("ground-truth spacing (m)", f"{self.gt_spacing_m:.4f}"),
         ]
         rows.append(("accuracy mean / median / p90 (m)",

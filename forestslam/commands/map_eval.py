@@ -46,7 +46,8 @@ def add_parser(subparsers) -> None:
                         "the SE(3) alignment of --trajectory (as `forest-slam run` does), before --T-gt-world")
     p.add_argument("--calib", type=Path, default=None,
                    help="stereo calibration YAML; with --trajectory the crop keeps only the GT points some camera "
-                        "sees (in its image, not occluded) within --max-range")
+                        "sees (in its image, not occluded: ray-cast against the mesh when there is one) within "
+                        "--max-range")
     p.add_argument("--max-views", type=int, default=300,
                    help="at most this many (evenly spaced) trajectory poses for the visibility crop (default 300)")
     p.add_argument("--thresholds", type=float, nargs="+", default=[0.05, 0.10, 0.20], help="F-score thresholds (m)")
