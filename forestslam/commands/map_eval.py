@@ -53,7 +53,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--thresholds", type=float, nargs="+", default=[0.05, 0.10, 0.20], help="F-score thresholds (m)")
     p.add_argument("--gt-voxel", type=float, default=None, help="voxelise the GT scan first (m)")
     p.add_argument("--no-mesh", dest="no_mesh", action="store_true",
-                   help="ignore a mesh beside the scan: accuracy point-to-plane")
+                   help="ignore a mesh beside the scan: accuracy point-to-plane, the observed region by the "
+                        "scan-only occlusion test")
     p.add_argument("--out", type=Path, default=None, help=f"folder for {JSON_NAME} and {PNG_NAME} (default: the map's folder)")
     p.set_defaults(func=run)
 
