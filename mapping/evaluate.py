@@ -254,10 +254,11 @@ def observed_mask(points: np.ndarray, observed_positions: np.ndarray, max_range:
 
 
 def _points_in_front(points: np.ndarray, poses_T_w_c: np.ndarray, max_range: float, min_depth_m: float,
-                     tree: cKDTree | None):
+                     tree: cKDTree | None, skip: np.ndarray | None = None):
     """The scan as (N,3) float64, its cKDTree (`tree`, or built; None for an empty scan) and, per
     camera pose T_w_c, (pose, indices of the scan points within `max_range` of it and more than
-    `min_depth_m` in front of it, those points in its frame)."""
+    `min_depth_m` in front of it, those points in its frame); the points `skip` (N,) marks when a
+    pose is reached are left out (it may change between poses)."""
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     poses = np.asarray(poses_T_w_c, dtype=float).reshape(-1, 4, 4)
     if len(P) == 0:
@@ -267,6 +268,8 @@ def _points_in_front(points: np.ndarray, poses_T_w_c: np.ndarray, max_range: flo
     def per_pose():
         for T in poses:
             idx = np.asarray(tree.query_ball_point(T[:3, 3], r=max_range), dtype=np.int64)
+            if skip is not None:
+                idx = idx[~skip[idx]]
             if len(idx) == 0:
                 continue
             pc = transform_points(inv_T(T), P[idx])
@@ -287,13 +290,13 @@ def raycast_visibility_mask(points: np.ndarray, poses_T_w_c: np.ndarray, camera:
     `max_range` metres, exactly: inside its image, and the ray from the camera to the point meets
     no triangle of the scan's `mesh` more than RAYCAST_TOLERANCE_M before it. The points must lie
     on the mesh (a scan sampled from it, as `forest-slam synth` writes them)."""
-    P, _, in_front = _points_in_front(points, poses_T_w_c, max_range, min_depth_m, tree)
-    vis = np.zeros(len(P), bool)
+    vis = np.zeros(len(np.asarray(points).reshape(-1, 3)), bool)
+    # points seen from an earlier pose are not cast again
+    P, _, in_front = _points_in_front(points, poses_T_w_c, max_range, min_depth_m, tree, skip=vis)
     for T, idx, pc in in_front:
         uv = project(camera.K, pc)
         inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & \
                  (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
-        inside &= ~vis[idx]                       # seen from an earlier pose already
         idx, pc = idx[inside], pc[inside]
         if len(idx) == 0:
             continue

@@ -23,9 +23,11 @@ import numpy as np
 
 def _mesh_disparity(mesh, T_w_c: np.ndarray, camera) -> np.ndarray:
     """The disparity an exact stereo matcher would give: the mesh ray-cast through every pixel."""
+    from frontend.geometry import back_project, transform_points
+
     v, u = np.mgrid[0:camera.height, 0:camera.width]
-    rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], -1).reshape(-1, 3)
-    t = mesh.first_hit(T_w_c[:3, 3], rays @ T_w_c[:3, :3].T + T_w_c[:3, 3])
+    rays = back_project(camera.K, np.stack([u.ravel(), v.ravel()], 1), np.ones(u.size))   # z = 1
+    t = mesh.first_hit(T_w_c[:3, 3], transform_points(T_w_c, rays))
     z = t / np.linalg.norm(rays, axis=1)
     with np.errstate(divide="ignore"):
         return np.where(np.isfinite(z), camera.fx * camera.baseline / z, np.nan).reshape(u.shape).astype(np.float32)
