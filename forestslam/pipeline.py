@@ -4,7 +4,7 @@ The pipeline only connects the stages (DESIGN.md), each of which takes one packe
   Tracking      frontend.Tracker       StereoFrame -> FrameResult (+ Keyframe)
   LocalMapping  backend.Backend        Keyframe -> local BA of the keyframe window
   LoopClosing   loop.LoopCloser        Keyframe -> LoopConstraint (-> loop factors, global optimisation)
-  MapFusion     mapping.MapFusion      Keyframe -> keyframe cloud; keyframe poses -> fused map
+  MapFusion     mapping.MapFusion      Keyframe, MapView -> clouds; keyframe poses -> fused map
   Outputs       forestslam.outputs     trajectories, maps, RunMetrics (forestslam.metrics) -> files
 At the end the back end's poses re-anchor every frame (`anchored_trajectory`), and the
 trajectories are evaluated against the ground truth. `run_sequence(record=FILE)` also writes
@@ -42,7 +42,7 @@ from frontend.geometry import inv_T
 from forestslam import outputs
 from frontend.io import write_text_atomic
 from forestslam.record import FrameRecord, Record, RecordHeader, RecordWriter
-from frontend.types import FrameResult, Keyframe, StereoCamera
+from frontend.types import FrameResult, Keyframe, MapView, StereoCamera
 
 log = logging.getLogger("forestslam.pipeline")
 
@@ -424,6 +424,14 @@ def _on_keyframe(st: Stages, kf: Keyframe, state: RunState) -> None:
         _close_loops(st, kf, state)
 
 
+def _on_map_view(st: Stages, view: MapView, state: RunState) -> None:
+    """Hand a map view (a tracked frame between keyframes) to MapFusion."""
+    t0 = time.perf_counter()
+    st.map_fusion.insert_view(view)
+    state.time("map_view_ms", (time.perf_counter() - t0) * 1e3)
+    view.image_left = view.image_right = None
+
+
 def _close_loops(st: Stages, kf: Keyframe, state: RunState) -> None:
     lc, be = st.loop_closing, st.local_mapping
     t0 = time.perf_counter()
@@ -465,6 +473,10 @@ def _track_sequence(seq, st: Stages, state: RunState, frames, progress: bool, re
             if recorder is not None:
                 recorder.log_keyframe(res.keyframe, len(state.loops), {k[:-3]: state.timings[k][-1] for k in (
                     "map_insert_ms", "local_ba_total_ms", "loop_total_ms") if k in state.timings})
+        if t.map_view is not None and st.map_fusion is not None:
+            if writer is not None:
+                writer.add_view(t.map_view)
+            _on_map_view(st, t.map_view, state)
         res.disparity = None
         bar.update(1)
         bar.set_postfix(kf=len(state.kf_stamps), loops=len(state.loops), status=res.status, refresh=False)
@@ -574,6 +586,8 @@ def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[s
     accs: dict[str, Any] = {}
     if st.map_fusion is not None:
         accs = {name: st.map_fusion.accumulate(kf_poses_by_name[name]) for name in names}
+        b = st.map_fusion.builder
+        fused.info["stereo_clouds"] = {"keyframes": len(b), "map_views": b.n_views}   # mapping.view_interval
     if st.lidar_map is not None:
         if cfg.mode == "mono":
             _metric_mono(cfg, st, seq, fused)
@@ -706,10 +720,14 @@ def _replay(cfg: Config, rec: Record, fe, out: Path, progress: bool) -> dict[str
     log.info("replay of %s: %d frames, %d keyframes of %s", rec.path, h.n_frames, len(h.keyframes), h.sequence)
     st = build_stages(cfg, fe, camera, tracking=False)
     state = RunState(frames=list(rec.frames))
-    bar = tqdm(rec.keyframes(), total=len(h.keyframes), desc="replay", unit="keyframe", disable=not progress,
-               dynamic_ncols=True)
-    for kf in bar:
-        _on_keyframe(st, kf, state)
+    bar = tqdm(total=len(h.keyframes), desc="replay", unit="keyframe", disable=not progress, dynamic_ncols=True)
+    for packet in rec.packets():
+        if isinstance(packet, MapView):      # the recording's map views, unless this config has none
+            if st.map_fusion is not None and cfg.mapping.view_interval is not None:
+                _on_map_view(st, packet, state)
+            continue
+        _on_keyframe(st, packet, state)
+        bar.update(1)
         bar.set_postfix(loops=len(state.loops), refresh=False)
     bar.close()
     inputs = RunInputs(h.sequence, Path(h.sequence_path), camera, np.asarray(h.T_left_rect, float),

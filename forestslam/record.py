@@ -15,10 +15,14 @@ pickles), 16-bit PNG disparities, PNG images and one `header.json`:
     kf/<id>/image_left.png       its rectified left image (and image_right.png where no disparity)
     kf/<id>/disparity.png        its disparity x16 as 16-bit PNG (0 = none), exact for SGBM's 1/16 px;
                                  any other disparity map is stored as disparity.npy (float32)
+    view/<frame>/T_kf_c.npy, T_w_c.npy, image_left.png, image_right.png
+                                 one map view (frontend.types.MapView; version 2): its pose relative
+                                 to its keyframe, its odometry pose and its rectified pair
 
 Descriptors are stored as LoopClosing keeps them (float16 with `loop.store_float16`). Keyframes
-are written as they arrive and read back one at a time, so neither side holds every keyframe's
-images. A file of another format or version is refused with one line (RecordError).
+and map views are written as they arrive and read back one at a time (`packets()`, in the order
+Tracking made them), so neither side holds every keyframe's images. Version 1 records (no map
+views) are read too; a file of another format or version is refused with one line (RecordError).
 """
 
 from __future__ import annotations
@@ -36,10 +40,11 @@ import numpy as np
 
 from forestslam.datasets.trajectory import Trajectory
 from forestslam.errors import UserError
-from frontend.types import BlurEstimate, Features, FrameResult, Keyframe, Matches, StereoPoints
+from frontend.types import BlurEstimate, Features, FrameResult, Keyframe, MapView, Matches, StereoPoints
 
 FORMAT = "forest-slam-record"
-VERSION = 1
+VERSION = 2
+_READS = (1, 2)          # version 1: the same without map views
 _FRAME_FIELDS = ("index", "stamp", "T_w_c", "ok", "status", "ref_kf_id", "T_kf_c", "has_T_kf_c")
 
 
@@ -80,6 +85,7 @@ class RecordHeader:
     tracking: dict[str, Any] = field(default_factory=dict)         # the tracker's statistics
     gt_frame: str | None = None            # frame of the ground truth, None without one
     keyframes: list[dict[str, Any]] = field(default_factory=list)  # id, frame_index, stamp, prev_kf_id, ...
+    views: list[dict[str, Any]] = field(default_factory=list)      # map views: frame_index, stamp, ref_kf_id
     n_frames: int = 0
     format: str = FORMAT
     version: int = VERSION
@@ -142,6 +148,7 @@ class RecordWriter:
         self.float16 = descriptors_float16
         self.zip = zipfile.ZipFile(self.tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1)
         self.keyframes: list[dict[str, Any]] = []
+        self.views: list[dict[str, Any]] = []
 
     def _put(self, name: str, data: bytes, compress: bool = True) -> None:
         self.zip.writestr(name, data, compress_type=zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED)
@@ -171,6 +178,16 @@ class RecordWriter:
                                "blur": None if kf.blur is None else [float(kf.blur.length_px), float(kf.blur.angle_deg),
                                                                      float(kf.blur.anisotropy)]})
 
+    def add_view(self, view: MapView) -> None:
+        """Store one map view packet (its pair: MapFusion computes its disparity)."""
+        base = f"view/{view.frame_index:06d}/"
+        self._put(base + "T_kf_c.npy", _npy(view.T_kf_c))
+        self._put(base + "T_w_c.npy", _npy(view.T_w_c))
+        self._put(base + "image_left.png", _png(view.image_left), compress=False)
+        self._put(base + "image_right.png", _png(view.image_right), compress=False)
+        self.views.append({"frame_index": int(view.frame_index), "stamp": float(view.stamp),
+                           "ref_kf_id": int(view.ref_kf_id)})
+
     def close(self, header: RecordHeader, frames: list[FrameRecord], ground_truth: Trajectory | None) -> Path:
         """Write the frame table, the ground truth and the header; rename the file into place."""
         n = len(frames)
@@ -190,6 +207,7 @@ class RecordWriter:
             self._put("gt/poses.npy", _npy(ground_truth.poses))
             header.gt_frame = ground_truth.frame
         header.keyframes = self.keyframes
+        header.views = self.views
         header.n_frames = n
         self._put("header.json", json.dumps(header.__dict__, indent=1, default=_plain).encode())
         self.zip.close()
@@ -203,7 +221,8 @@ class RecordWriter:
 
 
 class Record:
-    """A record opened for reading: `header`, `frames`, `ground_truth`, and `keyframes()` one at a time."""
+    """A record opened for reading: `header`, `frames`, `ground_truth`, and `keyframes()` (or
+    `packets()`: keyframes and map views) one at a time."""
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
@@ -216,9 +235,10 @@ class Record:
             raise RecordError(f"{self.path}: not a forest-slam record ({type(e).__name__}: {e}); "
                               f"write one with `forest-slam run --record FILE`") from None
         fmt, version = raw.get("format"), raw.get("version")
-        if fmt != FORMAT or version != VERSION:
+        if fmt != FORMAT or version not in _READS:
             raise RecordError(f"{self.path}: record format {fmt!r} version {version!r}; this forest-slam reads "
-                              f"{FORMAT!r} version {VERSION}: record it again with `forest-slam run --record FILE`")
+                              f"{FORMAT!r} versions {', '.join(map(str, _READS))}: record it again with "
+                              f"`forest-slam run --record FILE`")
         try:
             self.header = RecordHeader(**raw)
         except TypeError as e:
@@ -256,6 +276,24 @@ class Record:
         """The keyframe packets in the order Tracking made them, each with its images and disparity."""
         for meta in self.header.keyframes:
             yield self._keyframe(meta)
+
+    def packets(self) -> Iterator[Keyframe | MapView]:
+        """Keyframes and map views in the order Tracking made them (a map view after its keyframe)."""
+        kfs, views = self.header.keyframes, self.header.views
+        k = v = 0
+        while k < len(kfs) or v < len(views):
+            if v == len(views) or (k < len(kfs) and kfs[k]["frame_index"] <= views[v]["frame_index"]):
+                yield self._keyframe(kfs[k])
+                k += 1
+            else:
+                yield self._view(views[v])
+                v += 1
+
+    def _view(self, meta: dict[str, Any]) -> MapView:
+        base = f"view/{meta['frame_index']:06d}/"
+        return MapView(int(meta["frame_index"]), float(meta["stamp"]), int(meta["ref_kf_id"]),
+                       self._array(base + "T_kf_c.npy"), self._array(base + "T_w_c.npy"),
+                       self._image(base + "image_left.png"), self._image(base + "image_right.png"))
 
     def _keyframe(self, meta: dict[str, Any]) -> Keyframe:
         base = f"kf/{meta['id']:06d}/"

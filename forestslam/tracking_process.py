@@ -29,18 +29,19 @@ from typing import Any, Iterator
 
 log = logging.getLogger(__name__)
 
-QUEUE_FRAMES = 16        # results in flight: keyframes carry both images and a disparity (~1.5 MB at 480x300)
+QUEUE_FRAMES = 16        # results in flight: keyframes and map views carry both images (~1.5 MB at 480x300)
 
 
 @dataclass
 class Tracked:
     """One frame through Tracking: its result (None: skipped by odometry.frame_interval), the
-    rectification and tracking milliseconds, and the frame itself when tracked here."""
+    rectification and tracking milliseconds, the frame itself when tracked here, and its map view."""
 
     result: Any
     rectify_ms: float
     track_ms: float
     frame: Any = None
+    map_view: Any = None     # frontend.types.MapView when MapFusion makes a cloud of this frame too
 
 
 @dataclass
@@ -53,17 +54,50 @@ class TrackingSummary:
     peak_rss_mb: float = 0.0
 
 
+def map_view_interval(cfg) -> int | None:
+    """mapping.view_interval where this run builds a stereo map (else None: no map views)."""
+    m = cfg.mapping
+    return m.view_interval if cfg.mode == "stereo" and m.enabled and m.source in ("stereo", "both") else None
+
+
+class MapViewPicker:
+    """Which tracked frames become map views: one tracked against its keyframe ('ok') at least
+    `interval` frames after the last keyframe or map view (None: none)."""
+
+    def __init__(self, interval: int | None) -> None:
+        self.interval = interval
+        self._last: int | None = None           # frame index of the last keyframe or map view
+
+    def pick(self, res, frame):
+        from frontend.types import MapView
+
+        if self.interval is None or res is None:
+            return None
+        if res.keyframe is not None:
+            self._last = res.index
+            return None
+        if (res.status != "ok" or res.ref_kf_id is None or res.T_kf_c is None or self._last is None
+                or res.index - self._last < self.interval):
+            return None
+        self._last = res.index
+        return MapView(res.index, res.stamp, res.ref_kf_id, res.T_kf_c.copy(), res.T_w_c.copy(), frame.left,
+                       frame.right)
+
+
 def track_frames(cfg, seq, tracker) -> Iterator[Tracked]:
-    """Rectify (and degrade, for ablations) and track every frame of `seq`, in this process."""
+    """Rectify (and degrade, for ablations) and track every frame of `seq`, in this process; pick
+    the map views (MapViewPicker)."""
     from frontend.degrade import apply_degradation
 
     calib = seq.calibration
+    views = MapViewPicker(map_view_interval(cfg))
     for frame in seq:
         t0 = time.perf_counter()
         frame = calib.rectify(apply_degradation(frame, cfg.degradation))
         t1 = time.perf_counter()
         res = tracker.track(frame)
-        yield Tracked(res, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3, frame)
+        t2 = time.perf_counter()
+        yield Tracked(res, (t1 - t0) * 1e3, (t2 - t1) * 1e3, frame, views.pick(res, frame))
 
 
 class _ToQueue(logging.Handler):

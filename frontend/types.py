@@ -156,6 +156,25 @@ class Keyframe:
 
 
 @dataclass
+class MapView:
+    """A tracked frame between keyframes that MapFusion also makes a cloud of (mapping.view_interval):
+    more viewpoints fill the map where the keyframes' disparities have holes or cannot see.
+
+    `T_kf_c` is its pose relative to its reference keyframe `ref_kf_id` (the tracker's), by which its
+    cloud follows that keyframe's optimised pose; `T_w_c` its odometry pose (for the range model's
+    neighbours); `image_left` / `image_right` the rectified pair, from which MapFusion computes its
+    disparity and then drops them."""
+
+    frame_index: int
+    stamp: float
+    ref_kf_id: int
+    T_kf_c: np.ndarray
+    T_w_c: np.ndarray
+    image_left: np.ndarray | None = None
+    image_right: np.ndarray | None = None
+
+
+@dataclass
 class FrameResult:
     """What the tracker says about one frame.
 

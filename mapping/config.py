@@ -31,6 +31,13 @@ class MappingConfig(BaseModel):
     # 8 reached further than 4 at the same accuracy (docs/experiments.md)
     fusion_views: int = Field(8, ge=0)
     fusion_max_disparity_diff_px: float = Field(1.0, gt=0)  # a neighbour agrees within this disparity
+    # map views: a frame tracked against its keyframe this many frames after the last keyframe or
+    # map view is made a cloud too (SGBM in MapFusion), fused over the keyframes around it. Off: at
+    # 960x600 4 raised F@10cm within 15 m 0.777 -> 0.790 but the accuracy median 1.78 -> 1.98 cm and
+    # cost 3.1 -> 2.7 frames/s (docs/experiments.md)
+    view_interval: int | None = Field(None, ge=1)
+    # a map view's points meet this depth-error cap instead of max_depth_std_m (None: the same)
+    view_max_depth_std_m: float | None = Field(0.1, gt=0)
     max_disparity_step_px: float | None = Field(1.5, gt=0)  # reject pixels at depth edges (flying pixels); None = off
     min_texture: float | None = Field(2.0, ge=0)     # min grey-level std (0-255) in a 5x5 window; None = off
     lr_max_diff_px: float = Field(1.0, gt=0)         # left-right check, when a right disparity is given

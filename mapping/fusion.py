@@ -36,6 +36,7 @@ class FusionStats:
 
     n_keyframes: int = 0
     n_skipped: int = 0
+    n_views: int = 0            # map views among the clouds (mapping.view_interval)
     n_input_points: int = 0
     n_voxel_points: int = 0
     n_output_points: int = 0
@@ -51,11 +52,25 @@ class MapBuilder:
     def __init__(self, cfg: MappingConfig | None = None):
         self.cfg = cfg or MappingConfig()
         self._clouds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._views: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}   # map views' clouds, by keyframe
         self.stats = FusionStats()
 
     # --- storage -----------------------------------------------------------------------------
     def add(self, kf_id: int, cloud: DenseCloud) -> None:
         """Store (or replace) keyframe `kf_id`'s cloud, points in that keyframe's frame."""
+        self._clouds[int(kf_id)] = self._stored(kf_id, cloud)
+
+    def add_view(self, kf_id: int, T_kf_c: np.ndarray, cloud: DenseCloud) -> None:
+        """Add the cloud of a map view (mapping.view_interval), points in the view's frame, to
+        keyframe `kf_id`: it is kept in that keyframe's frame (moved by `T_kf_c`, the view's pose
+        relative to the keyframe) and follows the keyframe's pose in `fuse`."""
+        pts, col = self._stored(kf_id, cloud)
+        T = np.asarray(T_kf_c, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"map view of keyframe {kf_id}: T_kf_c must be a finite 4x4 matrix, got shape {T.shape}")
+        self._views.setdefault(int(kf_id), []).append((transform_points(T, pts).astype(np.float32), col))
+
+    def _stored(self, kf_id: int, cloud: DenseCloud) -> tuple[np.ndarray, np.ndarray]:
         pts = np.asarray(cloud.points_c, dtype=np.float32).reshape(-1, 3)
         col = np.asarray(cloud.colors).reshape(-1, 3)
         if len(col) != len(pts):
@@ -67,28 +82,39 @@ class MapBuilder:
             pts, col = pts[finite], col[finite]
         pts, col = cap_points(pts, col, self.cfg.max_points_per_keyframe, seed=int(kf_id))
         # copies, so the builder never pins a caller's larger arrays in memory
-        self._clouds[int(kf_id)] = (np.array(pts, np.float32, order="C"), np.array(col, np.uint8, order="C"))
+        return np.array(pts, np.float32, order="C"), np.array(col, np.uint8, order="C")
 
     def remove(self, kf_id: int) -> None:
+        """Drop keyframe `kf_id`'s cloud and those of its map views."""
         self._clouds.pop(int(kf_id), None)
+        self._views.pop(int(kf_id), None)
+
+    def _parts(self, kf_id: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The keyframe's own cloud and its map views' clouds, all in the keyframe's frame."""
+        own = [self._clouds[kf_id]] if kf_id in self._clouds else []
+        return own + self._views.get(kf_id, [])
 
     def __len__(self) -> int:
-        return len(self._clouds)
+        return len(self.keyframe_ids)
 
     def __contains__(self, kf_id: object) -> bool:
-        return kf_id in self._clouds
+        return kf_id in self._clouds or kf_id in self._views
 
     @property
     def keyframe_ids(self) -> list[int]:
-        return sorted(self._clouds)
+        return sorted(set(self._clouds) | set(self._views))
+
+    @property
+    def n_views(self) -> int:
+        return sum(len(v) for v in self._views.values())
 
     @property
     def n_points(self) -> int:
-        return sum(len(p) for p, _ in self._clouds.values())
+        return sum(len(p) for k in self.keyframe_ids for p, _ in self._parts(k))
 
     @property
     def nbytes(self) -> int:
-        return sum(p.nbytes + c.nbytes for p, c in self._clouds.values())
+        return sum(p.nbytes + c.nbytes for k in self.keyframe_ids for p, c in self._parts(k))
 
     # --- fusion ------------------------------------------------------------------------------
     def fuse(self, poses: dict[int, np.ndarray]) -> o3d.geometry.PointCloud:
@@ -109,22 +135,23 @@ class MapBuilder:
         """Every stored keyframe cloud with a pose, moved into the world and added to `acc` (a new
         accumulator at `cfg.voxel_size` when None); sets `stats` (keyframes used and skipped)."""
         cfg = self.cfg
-        ids = [k for k in sorted(self._clouds) if k in poses]
-        skipped = len(self._clouds) - len(ids)
+        all_ids = self.keyframe_ids
+        ids = [k for k in all_ids if k in poses]
+        skipped = len(all_ids) - len(ids)
         if skipped:
             log.warning("map fusion: %d of %d keyframe clouds have no pose and are left out",
-                        skipped, len(self._clouds))
-        self.stats = FusionStats(n_keyframes=len(ids), n_skipped=skipped)
+                        skipped, len(all_ids))
+        self.stats = FusionStats(n_keyframes=len(ids), n_skipped=skipped,
+                                 n_views=sum(len(self._views.get(k, [])) for k in ids))
         acc = VoxelAccumulator(cfg.voxel_size) if acc is None else acc
         chunks = ChunkedAdd(acc, cfg.fusion_chunk_points)
         for k in ids:
-            pts, col = self._clouds[k]
-            if not len(pts):
-                continue
             T = np.asarray(poses[k], dtype=float)
             if T.shape != (4, 4) or not np.isfinite(T).all():
                 raise ValueError(f"pose of keyframe {k} must be a finite 4x4 matrix, got shape {T.shape}")
-            chunks.add(transform_points(T, pts), col)
+            for pts, col in self._parts(k):
+                if len(pts):
+                    chunks.add(transform_points(T, pts), col)
         chunks.flush()
         return acc
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from frontend.geometry import make_T
 from frontend.types import StereoCamera
@@ -115,8 +116,64 @@ def test_map_fusion_builds_every_keyframe_and_holds_a_bounded_window(views):
     mf = MapFusion(_cfg(fusion_views=views, max_depth_std_m=None), StereoConfig(), CAM)
     for i in range(7):
         mf.insert(_kf(i, 20.0))
-        assert len(mf._views) <= 2 * views + 1
+        assert len(mf._window) <= 2 * views + 1
     assert len(mf.builder) == (7 if views == 0 else 7 - views)              # the last ones wait for their window
     pcd = mf.fuse({i: make_T(np.eye(3), [0.0, 0.0, 0.4 * i]) for i in range(7)})
     assert len(mf.builder) == 7 and len(pcd.points) > 100
     np.testing.assert_allclose(np.asarray(pcd.points)[:, 2], 20.0, atol=1e-3)
+
+
+def test_map_views_follow_their_keyframes_pose_and_wait_for_the_keyframes_after_them(monkeypatch):
+    # keyframes 0.4 m apart facing the plane z = 20; after each one a map view 0.2 m further on
+    from frontend.config import StereoConfig
+    from frontend.types import MapView
+    from mapping.stage import MapFusion
+
+    W = 2
+    mf = MapFusion(_cfg(fusion_views=W, max_depth_std_m=None), StereoConfig(), CAM)
+    # a map view's disparity is SGBM's on its pair: here the plane's, exactly, from the view's depth
+    disparities = iter(np.full((CAM.height, CAM.width), FB / (20.0 - 0.4 * i - 0.2), np.float32) for i in range(6))
+    monkeypatch.setattr(mf, "_disparity", lambda left, right: next(disparities))
+    T_kf_c = make_T(np.eye(3), [0.0, 0.0, 0.2])
+    for i in range(6):
+        mf.insert(_kf(i, 20.0))
+        mf.insert_view(MapView(3 * i + 1, 0.1 * i, i, T_kf_c, make_T(np.eye(3), [0.0, 0.0, 0.4 * i + 0.2]),
+                               _img(10 + i), _img(10 + i)))
+        assert sum(e.T_kf_c is None for e in mf._window) <= 2 * W + 1   # the window counts keyframes
+        assert mf.builder.n_views == max(0, i + 1 - W)                   # a view waits for the W keyframes after it
+    # a view's points lie on the plane only when placed by T_kf_c (at its keyframe's pose: 0.2 m short)
+    pts = np.asarray(mf.fuse({i: make_T(np.eye(3), [0.0, 0.0, 0.4 * i]) for i in range(6)}).points)
+    assert mf.builder.n_views == 6 and mf.builder.stats.n_views == 6 and len(mf.builder) == 6
+    assert len(pts) > 100
+    np.testing.assert_allclose(pts[:, 2], 20.0, atol=1e-3)
+    # the optimised poses move each keyframe 1 m sideways (20 voxels): the views' points move with it
+    moved = np.asarray(mf.fuse({i: make_T(np.eye(3), [1.0, 0.0, 0.4 * i]) for i in range(6)}).points)
+    assert len(moved) == len(pts)
+    assert cKDTree(pts + [1.0, 0.0, 0.0]).query(moved)[0].max() < 1e-3
+    mf.builder.remove(5)                                                    # a keyframe takes its views along
+    assert mf.builder.n_views == 5 and 5 not in mf.builder
+
+
+def test_map_views_are_frames_tracked_against_their_keyframe_every_interval_frames():
+    from types import SimpleNamespace
+
+    from forestslam.tracking_process import MapViewPicker
+    from frontend.types import FrameResult
+
+    frame = SimpleNamespace(left=_img(1), right=_img(2))
+    kf = SimpleNamespace(id=0)
+
+    def result(i, status="ok", keyframe=None):
+        return FrameResult(i, 0.1 * i, np.eye(4), status != "lost", status, ref_kf_id=0, T_kf_c=np.eye(4),
+                           keyframe=keyframe)
+
+    picker = MapViewPicker(3)
+    statuses = {0: ("init", kf), 5: ("bridged", None), 8: ("ok", kf), 9: ("lost", None)}
+    picked = [i for i in range(16) if picker.pick(result(i, *statuses.get(i, ("ok", None))), frame) is not None]
+    # every 3rd frame after a keyframe or view; a bridged frame is no view; keyframe 8 starts again
+    assert picked == [3, 6, 11, 14]
+    v = MapViewPicker(3)
+    v.pick(result(0, "init", kf), frame)
+    view = v.pick(result(3), frame)
+    assert (view.frame_index, view.ref_kf_id) == (3, 0) and view.image_left is frame.left
+    assert all(MapViewPicker(None).pick(result(i), frame) is None for i in range(5))

@@ -29,10 +29,10 @@ def tiny_bag(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run(tiny_bag, tmp_path_factory):
     """The tiny run, which also records its front end's output (`run --record`) beside its folder,
-    with the BA-only comparison (`--compare ba`)."""
+    with the BA-only comparison (`--compare ba`) and map views (`mapping.view_interval`)."""
     out = tmp_path_factory.mktemp("run")
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800",
-                                                      "eval.compare_ba=true"])
+                                                      "eval.compare_ba=true", "mapping.view_interval=4"])
     metrics = run_sequence(cfg, tiny_bag, out, progress=False, record=out.parent / "tiny.record.npz", overwrite=True)
     return out, metrics
 
@@ -47,6 +47,9 @@ def test_run_writes_every_output(run):
     on_disk = json.loads((out / "metrics.json").read_text())
     assert on_disk["frames"] == metrics["frames"] == 36
     assert metrics["keyframes"] >= 2
+    # frames between keyframes made map views too (mapping.view_interval), and the replay tests redo them
+    assert metrics["map"]["stereo_clouds"]["keyframes"] == metrics["keyframes"]
+    assert metrics["map"]["stereo_clouds"]["map_views"] > 0
     assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
     t = metrics["timings"]       # the SLAM result (to the fused map) comes before evaluation and outputs
     assert 0 < t["slam_s"] < t["total_s"] and t["slam_fps"] > t["fps"] and t["map_fusion_ms"]["n"] == 1
@@ -59,7 +62,8 @@ def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run
     assert "Tracking runs in its own process" in (out / "run.log").read_text()
     assert "frame 0: initialised" in (out / "run.log").read_text()        # the tracker's log reaches run.log
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800",
-                                                      "eval.compare_ba=true", "concurrent=false"])
+                                                      "eval.compare_ba=true", "mapping.view_interval=4",
+                                                      "concurrent=false"])
     seq_metrics = run_sequence(cfg, tiny_bag, tmp_path / "seq", progress=False)
     for name in ("trajectory_odometry.tum", "trajectory_ba.tum", "trajectory_slam.tum", "map.ply",
                  "loop_diagnostics.json"):

@@ -8,7 +8,7 @@ import numpy as np
 
 from forestslam.datasets.trajectory import Trajectory
 from forestslam.record import FrameRecord, Record, RecordHeader, RecordWriter
-from frontend.types import BlurEstimate, Features, Keyframe, Matches, StereoPoints
+from frontend.types import BlurEstimate, Features, Keyframe, MapView, Matches, StereoPoints
 
 
 def _keyframe(rng, kf_id: int, prev: int | None, disparity: str) -> Keyframe:
@@ -46,8 +46,15 @@ def test_keyframes_frames_and_ground_truth_come_back_exactly(tmp_path):
                                                                                  "lost", False)]
     gt = Trajectory(np.array([0.0, 0.05]), np.stack([np.eye(4)] * 2), "left_camera")
     w = RecordWriter(tmp_path / "r.npz", descriptors_float16=True)
+    # map views between the keyframes (frame indices 0, 3, 6): two after keyframe 0, one after keyframe 1
+    views = [MapView(f, 0.05 * f, kf, np.eye(4) * (1 + f), np.eye(4) * (2 + f),
+                     rng.integers(0, 256, (30, 40, 3), dtype=np.uint8), rng.integers(0, 256, (30, 40, 3), dtype=np.uint8))
+             for f, kf in ((1, 0), (2, 0), (4, 1))]
     for kf in kfs:
         w.add_keyframe(kf)
+        for v in views:
+            if v.ref_kf_id == kf.id:
+                w.add_view(v)
     w.close(_header(), frames, gt)
     assert [p.name for p in tmp_path.iterdir()] == ["r.npz"]          # no partial file left
 
@@ -58,6 +65,14 @@ def test_keyframes_frames_and_ground_truth_come_back_exactly(tmp_path):
         and np.array_equal(a.T_w_c, b.T_w_c) for a, b in zip(rec.frames, frames))
     assert rec.frames[1].T_kf_c is None and np.array_equal(rec.frames[0].T_kf_c, np.eye(4))
     assert np.array_equal(rec.ground_truth.poses, gt.poses) and rec.ground_truth.frame == "left_camera"
+    packets = list(rec.packets())                    # in the order Tracking made them
+    assert [(type(p).__name__, p.frame_index) for p in packets] == [
+        ("Keyframe", 0), ("MapView", 1), ("MapView", 2), ("Keyframe", 3), ("MapView", 4), ("Keyframe", 6)]
+    for a, b in zip(views, [p for p in packets if isinstance(p, MapView)]):
+        assert (a.frame_index, a.stamp, a.ref_kf_id) == (b.frame_index, b.stamp, b.ref_kf_id)
+        for x, y in ((a.T_kf_c, b.T_kf_c), (a.T_w_c, b.T_w_c), (a.image_left, b.image_left),
+                     (a.image_right, b.image_right)):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
     back = list(rec.keyframes())
     assert [k.id for k in back] == [0, 1, 2]
     for a, b in zip(kfs, back):
@@ -85,3 +100,24 @@ def test_an_unfinished_record_leaves_no_file(tmp_path):
     w.add_keyframe(_keyframe(np.random.default_rng(1), 0, None, "sgbm"))
     w.abort()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_version_1_record_without_map_views_is_still_read(tmp_path):
+    import json
+    import zipfile
+
+    w = RecordWriter(tmp_path / "r.npz")
+    w.add_keyframe(_keyframe(np.random.default_rng(2), 0, None, "sgbm"))
+    w.close(_header(), [FrameRecord(0, 0.0, np.eye(4), 0, np.eye(4), "init")], None)
+    with zipfile.ZipFile(tmp_path / "r.npz") as src, zipfile.ZipFile(tmp_path / "v1.npz", "w") as dst:
+        for name in src.namelist():
+            data = src.read(name)
+            if name == "header.json":                 # what version 1 wrote: no map views
+                h = json.loads(data)
+                h["version"] = 1
+                del h["views"]
+                data = json.dumps(h).encode()
+            dst.writestr(name, data)
+    rec = Record(tmp_path / "v1.npz")
+    assert rec.header.views == [] and [type(p).__name__ for p in rec.packets()] == ["Keyframe"]
+    rec.close()

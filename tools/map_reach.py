@@ -1,5 +1,6 @@
 """How far the map reaches, and how well, for range-model settings: keyframe clouds of a synthetic
-sequence built from its SGBM disparities at ground-truth poses (every --every-th frame a keyframe),
+sequence built by MapFusion from its SGBM disparities at ground-truth poses (every --every-th
+frame a keyframe, with --view-every every such frame between them a map view),
 so the mapping settings are compared without tracking in the way; each setting's map is scored
 point-to-mesh within each --ranges of the keyframes (completeness over the scan points the
 keyframes see within that range: ray-cast against the mesh, or with --visibility splat the
@@ -7,6 +8,8 @@ occlusion test among the scan's points that a scan without a mesh gets).
 
     .venv/bin/python tools/map_reach.py --bag data/loop800.bag --every 6 --ranges 8 15 \
         --setting fusion_views=0 --setting fusion_views=8,max_depth_m=20
+    .venv/bin/python tools/map_reach.py --bag data/loop150-s7-x1.bag --every 8 --view-every 4 \
+        --setting view_interval=null --setting view_max_depth_std_m=0.15
 
 A setting is comma-separated mapping keys (MappingConfig) on top of the defaults; the sequence
 needs NAME.gt_map.ply and NAME.gt_mesh.ply beside the bag (forest-slam synth, tools/synth_mesh.py).
@@ -19,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 
 def _mesh_disparity(mesh, T_w_c: np.ndarray, camera) -> np.ndarray:
@@ -33,10 +37,12 @@ def _mesh_disparity(mesh, T_w_c: np.ndarray, camera) -> np.ndarray:
         return np.where(np.isfinite(z), camera.fx * camera.baseline / z, np.nan).reshape(u.shape).astype(np.float32)
 
 
-def _keyframes(bag: Path, every: int, max_frames: int | None, mesh=None):
-    """(rectified left RGB, disparity, ground-truth pose T_w_c of the rectified left camera) of
-    every `every`-th frame, and the rectified camera; the disparity is SGBM's, or the `mesh`'s
-    exact one when given."""
+def _frames(bag: Path, every: int, view_every: int | None, max_frames: int | None, mesh=None):
+    """Keyframes (rectified left RGB, disparity, ground-truth pose T_w_c of the rectified left
+    camera) of every `every`-th frame, map views (rectified left and right RGB, pose, index of the
+    keyframe before it) of every `view_every`-th frame in between, and the rectified camera; a
+    keyframe's disparity is SGBM's, or the `mesh`'s exact one when given (a map view's is always
+    SGBM's, computed by MapFusion as in a run)."""
     import cv2
     from tqdm import tqdm
 
@@ -53,36 +59,46 @@ def _keyframes(bag: Path, every: int, max_frames: int | None, mesh=None):
     camera = calib.rectified_camera
     stereo = StereoMatcher(cfg.stereo, camera)
     poses = dict(zip(np.round(gt.stamps, 6), gt.poses @ calib.T_left_rectleft))
-    out = []
+    kfs, views = [], []
     for k, frame in enumerate(tqdm(seq, total=len(seq), desc=bag.stem, unit="frame")):
-        if k % every:
+        is_view = bool(view_every) and k % every and not k % view_every
+        if k % every and not is_view:
             continue
         f = calib.rectify(frame)
-        gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (f.left, f.right))
         T = poses[round(f.stamp, 6)]
-        out.append((f.left, stereo.compute_disparity(gl, gr) if mesh is None else _mesh_disparity(mesh, T, camera), T))
-    return out, camera, cfg.mapping
+        if is_view:
+            views.append((f.left, f.right, T, len(kfs) - 1))
+            continue
+        gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (f.left, f.right))
+        kfs.append((f.left, stereo.compute_disparity(gl, gr) if mesh is None else _mesh_disparity(mesh, T, camera), T))
+    return kfs, views, camera, cfg
 
 
-def _map(kfs, camera, cfg):
-    from mapping.cloud import depth_view, fused_keyframe_cloud, keyframe_cloud
-    from mapping.fusion import MapBuilder
+def _map(kfs, views, camera, cfg, stereo_cfg):
+    """The map MapFusion makes of these keyframes and map views at their poses."""
+    from types import SimpleNamespace
 
-    b = MapBuilder(cfg)
-    W = cfg.fusion_views
-    views = [depth_view(img, d, T, camera, cfg) for img, d, T in kfs] if W else None
+    from frontend.geometry import inv_T
+    from frontend.types import MapView
+    from mapping.stage import MapFusion
+
+    mf = MapFusion(cfg, stereo_cfg, camera)
+    after: dict[int, list] = {}
+    for left, right, T, i in views if cfg.view_interval else []:     # view_interval=null: none
+        after.setdefault(i, []).append((left, right, T))
     for i, (img, d, T) in enumerate(kfs):
-        if W == 0:
-            b.add(i, keyframe_cloud(img, d, camera, cfg))
-        else:
-            b.add(i, fused_keyframe_cloud(views[i], views[max(0, i - W):i] + views[i + 1:i + 1 + W], camera, cfg))
-    return np.asarray(b.fuse({i: T for i, (_, _, T) in enumerate(kfs)}).points)
+        mf.insert(SimpleNamespace(id=i, T_w_c=T, image_left=img, image_right=None, disparity=d))
+        for left, right, Tv in after.get(i, []):
+            mf.insert_view(MapView(0, 0.0, i, inv_T(T) @ Tv, Tv, left, right))
+    return np.asarray(mf.fuse({i: T for i, (_, _, T) in enumerate(kfs)}).points)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bag", type=Path, required=True)
     ap.add_argument("--every", type=int, default=6, help="a keyframe every this many frames")
+    ap.add_argument("--view-every", type=int, default=None,
+                    help="a map view every this many frames between the keyframes (mapping.view_interval)")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--ranges", type=float, nargs="+", default=[8.0, 15.0])
     ap.add_argument("--views", type=int, default=30, help="keyframes for the visibility crop")
@@ -97,19 +113,20 @@ def main() -> int:
     from mapping.fusion import read_gt
 
     G, N, mesh = read_gt(a.bag.with_suffix(".gt_map.ply"), a.bag.with_suffix(".gt_mesh.ply"))
-    kfs, camera, base = _keyframes(a.bag, a.every, a.max_frames, mesh if a.depth == "mesh" else None)
+    kfs, views, camera, full = _frames(a.bag, a.every, a.view_every, a.max_frames, mesh if a.depth == "mesh" else None)
+    base = full.mapping
     poses = np.stack([T for _, _, T in kfs])
     sub = poses[np.unique(np.linspace(0, len(poses) - 1, min(a.views, len(poses))).round().astype(int))]
     seen = {r: (raycast_visibility_mask(G, sub, camera, r, mesh) if a.visibility == "raycast"
                 else visibility_mask(G, sub, camera, r)) for r in a.ranges}
     print(f"| {a.bag.stem} setting | points | " + " | ".join(
         f"{r:g} m: acc med / p90 cm | F@5 / 10 / 20 | R@10" for r in a.ranges) + " | s |")
-    print("| --- " * (3 + len(a.ranges)) + "|")
+    print("| --- " * (3 + 3 * len(a.ranges)) + "|")
     for setting in a.setting or [""]:
-        upd = dict(kv.split("=", 1) for kv in setting.split(",") if kv)
+        upd = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in setting.split(",") if kv)}
         cfg = base.model_validate({**base.model_dump(), **upd})
         t0 = time.perf_counter()
-        P = _map(kfs, camera, cfg)
+        P = _map(kfs, views, camera, cfg, full.stereo)
         cells = []
         for r in a.ranges:
             m = evaluate_map(P, G[seen[r]], gt_normals=N[seen[r]], gt_mesh=mesh,
