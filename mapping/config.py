@@ -36,7 +36,8 @@ class MappingConfig(BaseModel):
     # 960x600 4 raised F@10cm within 15 m 0.777 -> 0.790 but the accuracy median 1.78 -> 1.98 cm and
     # cost 3.1 -> 2.7 frames/s (docs/experiments.md)
     view_interval: int | None = Field(None, ge=1)
-    # a map view's points meet this depth-error cap instead of max_depth_std_m (None: the same)
+    # a map view's points meet this depth-error cap instead of max_depth_std_m (None: the same);
+    # with the keyframes' 0.15 views cost loop800 F@10cm within 8 m, with 0.1 they add (docs/experiments.md)
     view_max_depth_std_m: float | None = Field(0.1, gt=0)
     max_disparity_step_px: float | None = Field(1.5, gt=0)  # reject pixels at depth edges (flying pixels); None = off
     min_texture: float | None = Field(2.0, ge=0)     # min grey-level std (0-255) in a 5x5 window; None = off
