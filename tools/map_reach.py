@@ -9,7 +9,7 @@ occlusion test among the scan's points that a scan without a mesh gets).
     .venv/bin/python tools/map_reach.py --bag data/loop800.bag --every 6 --ranges 8 15 \
         --setting fusion_views=0 --setting fusion_views=8,max_depth_m=20
     .venv/bin/python tools/map_reach.py --bag data/loop150-s7-x1.bag --every 8 --view-every 4 \
-        --setting view_interval=null --setting view_max_depth_std_m=0.15
+        --setting view_interval=null --setting view_interval=4,view_max_depth_std_m=0.15
 
 A setting is comma-separated mapping keys (MappingConfig) on top of the defaults; the sequence
 needs NAME.gt_map.ply and NAME.gt_mesh.ply beside the bag (forest-slam synth, tools/synth_mesh.py).
@@ -98,7 +98,8 @@ def main() -> int:
     ap.add_argument("--bag", type=Path, required=True)
     ap.add_argument("--every", type=int, default=6, help="a keyframe every this many frames")
     ap.add_argument("--view-every", type=int, default=None,
-                    help="a map view every this many frames between the keyframes (mapping.view_interval)")
+                    help="a map view every this many frames between the keyframes, for the settings "
+                         "that set view_interval (mapping.view_interval)")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--ranges", type=float, nargs="+", default=[8.0, 15.0])
     ap.add_argument("--views", type=int, default=30, help="keyframes for the visibility crop")
