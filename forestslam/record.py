@@ -12,7 +12,8 @@ pickles), 16-bit PNG disparities, PNG images and one `header.json`:
     gt/stamps.npy, gt/poses.npy  ground truth of the left camera, when the sequence has one
     kf/<id>/<field>.npy          one Keyframe: T_w_c, T_prev_c, keypoints, descriptors, scores,
                                  stereo points, matches to the previous keyframe
-    kf/<id>/image_left.png       its rectified left image (and image_right.png where no disparity)
+    kf/<id>/image_left.png       its rectified left image, and image_right.png (version 2 records
+                                 written before the map's disparities were refined: only without one)
     kf/<id>/disparity.png        its disparity x16 as 16-bit PNG (0 = none), exact for SGBM's 1/16 px;
                                  any other disparity map is stored as disparity.npy (float32)
     view/<frame>/T_kf_c.npy, T_w_c.npy, image_left.png, image_right.png
@@ -168,13 +169,13 @@ class RecordWriter:
                 self._put(base + "disparity.png", _png(d16), compress=False)
             else:
                 self._put(base + "disparity.npy", _npy(kf.disparity.astype(np.float32)))
-        elif kf.image_right is not None:
+        if kf.image_right is not None:      # MapFusion refines the disparity with it
             self._put(base + "image_right.png", _png(kf.image_right), compress=False)
         self.keyframes.append({"id": int(kf.id), "frame_index": int(kf.frame_index), "stamp": float(kf.stamp),
                                "prev_kf_id": None if kf.prev_kf_id is None else int(kf.prev_kf_id),
                                "image_size": [int(v) for v in kf.features.image_size], "disparity": disparity,
                                "image_left": kf.image_left is not None,
-                               "image_right": kf.disparity is None and kf.image_right is not None,
+                               "image_right": kf.image_right is not None,
                                "blur": None if kf.blur is None else [float(kf.blur.length_px), float(kf.blur.angle_deg),
                                                                      float(kf.blur.anisotropy)]})
 

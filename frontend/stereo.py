@@ -42,6 +42,57 @@ def empty_stereo(n: int) -> StereoPoints:
     return StereoPoints(np.full((n, 2), np.nan), np.full((n, 3), np.nan), np.zeros(n, bool))
 
 
+def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, window: int,
+                     iterations: int = 2, max_step_px: float = 1.0) -> np.ndarray:
+    """A dense disparity map refined to sub-pixel accuracy by Lucas-Kanade along the rows.
+
+    SGBM's sub-pixel step is biased (about -0.1 px on our forests, see tools/stereo_bias.py) and
+    coarse; here each valid pixel's disparity is the one that best aligns its `window` x `window`
+    patch of the left grey image with the right one, a constant disparity over the patch and the
+    patch's brightness offset estimated along (zero-mean residuals). All patches at once: with R
+    the right image warped by every pixel's own disparity d(x), residual e = L - R and gradient G
+    of R, the patch around p moved by d(p) has residual e + G (d(p) - d) to first order, so the
+    Gauss-Newton step is a ratio of box-filtered covariances,
+        d(p) <- [cov(G, G d) - cov(G, e)] / var(G)     over the patch's valid pixels,
+    iterated `iterations` times. A pixel whose disparity leaves its input by more than
+    `max_step_px` (a patch across a depth edge, an SGBM mismatch) becomes invalid, and invalid
+    (NaN) pixels stay so and take no part. `left` and `right` are grey images of one exposure
+    (StereoMatcher.match_exposure)."""
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"disparity refinement window must be odd and at least 3, got {window}")
+    L = np.asarray(grey_image(left), np.float32)
+    R = np.asarray(grey_image(right), np.float32)
+    d0 = np.asarray(disparity, np.float32)
+    if L.shape != R.shape or L.shape != d0.shape:
+        raise ValueError(f"left {L.shape}, right {R.shape} and disparity {d0.shape} differ in size")
+    h, w = L.shape
+    gx = cv2.Sobel(R, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)          # central difference
+    u = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w))
+    v = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
+    ok = np.isfinite(d0)
+    d = np.where(ok, d0, np.float32(0.0))
+
+    def box(x: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(x, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    for _ in range(iterations):
+        m = ok.astype(np.float32)
+        mu = np.ascontiguousarray(u - d)
+        Rw = cv2.remap(R, mu, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        G = cv2.remap(gx, mu, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) * m
+        e = (L - Rw) * m
+        n = np.maximum(box(m), np.float32(1.0))
+        sg = box(G)
+        var = box(G * G) - sg * sg / n
+        cov_gd = box(G * G * d) - sg * box(G * d) / n
+        cov_ge = box(G * e) - sg * box(e) / n
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d_new = (cov_gd - cov_ge) / var
+        ok &= (var > 1e-3) & np.isfinite(d_new) & (np.abs(d_new - d0) <= max_step_px)
+        d = np.where(ok, d_new, np.float32(0.0)).astype(np.float32)
+    return np.where(ok, d, np.float32(np.nan)).astype(np.float32)
+
+
 class StereoMatcher:
     """Depth for one rectified pair with `camera`'s intrinsics and baseline."""
 
@@ -94,6 +145,16 @@ class StereoMatcher:
             invalid |= disp > u
         disp[invalid] = np.nan
         return disp
+
+    def refine(self, left: np.ndarray, right: np.ndarray, disparity: np.ndarray, window: int,
+               iterations: int = 2) -> np.ndarray:
+        """`disparity` of this pair refined densely (`refine_disparity`, the right image first
+        mapped onto the left's exposure); depths outside the configured range become invalid."""
+        gl, gr = grey_image(left), grey_image(right)
+        d = refine_disparity(gl, self.match_exposure(gl, gr), disparity, window, iterations)
+        with np.errstate(invalid="ignore"):
+            d[(d < self.d_min) | (d > self.d_max)] = np.nan
+        return d
 
     def match_exposure(self, gl: np.ndarray, gr: np.ndarray) -> np.ndarray:
         """The right grey image mapped affinely onto the left's mean and contrast (SGBM's cost

@@ -39,6 +39,10 @@ class MappingConfig(BaseModel):
     # a map view's points meet this depth-error cap instead of max_depth_std_m (None: the same);
     # with the keyframes' 0.15 views cost loop800 F@10cm within 8 m, with 0.1 they add (docs/experiments.md)
     view_max_depth_std_m: float | None = Field(0.1, gt=0)
+    # the map's disparities refined by Lucas-Kanade over this odd window (frontend.stereo.refine_disparity;
+    # None = SGBM's): 7 removed SGBM's -0.1 px bias and lowered the accuracy median at 480x300 and
+    # 960x600, where 5 and 9 each lost at one resolution (docs/experiments.md)
+    refine_window_px: int | None = Field(7, ge=3)
     max_disparity_step_px: float | None = Field(1.5, gt=0)  # reject pixels at depth edges (flying pixels); None = off
     min_texture: float | None = Field(2.0, ge=0)     # min grey-level std (0-255) in a 5x5 window; None = off
     lr_max_diff_px: float = Field(1.0, gt=0)         # left-right check, when a right disparity is given
@@ -65,6 +69,13 @@ class MappingConfig(BaseModel):
     # slam.bag as ROS1, or a ROS 2 bag folder slam_bag/ (sqlite3 .db3 or .mcap storage); forestslam.reporting.slambag
     bag_format: Literal["ros1", "ros2-sqlite3", "mcap"] = "ros1"
     bag_path_snapshots: int = Field(1, ge=1)         # Path messages per trajectory in slam.bag (growing)
+
+    @field_validator("refine_window_px")
+    @classmethod
+    def _check_odd(cls, v: int | None) -> int | None:
+        if v is not None and v % 2 == 0:
+            raise ValueError(f"must be odd (a window centred on its pixel), got {v}")
+        return v
 
     @field_validator("T_cam_lidar")
     @classmethod

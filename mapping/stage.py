@@ -4,6 +4,7 @@ clouds are fused with any set of keyframe poses (mapping.fusion.MapBuilder)."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +17,8 @@ from mapping.cloud import DepthView, depth_view, fused_keyframe_cloud, keyframe_
 from mapping.config import MappingConfig
 from mapping.fusion import MapBuilder
 from mapping.voxel import VoxelAccumulator
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -47,18 +50,37 @@ class MapFusion:
         self._stereo: StereoMatcher | None = None     # keyframes without a disparity map, and map views
         self._window: list[_Entry] = []                # built and pending views, in order
         self._next = 0                                 # index in _window of the next view to build
+        self._warned_unrefined = False
 
-    def _disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def _matcher(self) -> StereoMatcher:
         if self._stereo is None:
             self._stereo = StereoMatcher(self._stereo_cfg, self.camera)
-        return self._stereo.compute_disparity(left, right)
+        return self._stereo
+
+    def _disparity(self, left: np.ndarray, right: np.ndarray | None, disparity: np.ndarray | None,
+                   what: str) -> np.ndarray:
+        """The map's disparity of a pair: `disparity` (SGBM here when None), refined densely
+        (`cfg.refine_window_px`) where the right image is at hand."""
+        if disparity is None:
+            if right is None:
+                raise ValueError(f"{what} carries neither a disparity nor a right image: MapFusion needs one")
+            disparity = self._matcher().compute_disparity(left, right)
+        if self.cfg.refine_window_px is None:
+            return disparity
+        if right is None:
+            if not self._warned_unrefined:
+                log.warning("%s carries no right image: its disparity enters the map unrefined "
+                            "(mapping.refine_window_px needs the pair), and so may later ones'", what)
+                self._warned_unrefined = True
+            return disparity
+        return self._matcher().refine(left, right, disparity, self.cfg.refine_window_px)
 
     def insert(self, kf: Keyframe) -> None:
         """The keyframe's cloud from its rectified left image and disparity (SGBM here when the
-        tracker computed none, as keypoint stereo does)."""
+        tracker computed none, as keypoint stereo does), refined with its right image."""
         if kf.image_left is None:
             raise ValueError(f"keyframe {kf.id} carries no image: MapFusion needs image_left (and a disparity)")
-        disp = kf.disparity if kf.disparity is not None else self._disparity(kf.image_left, kf.image_right)
+        disp = self._disparity(kf.image_left, kf.image_right, kf.disparity, f"keyframe {kf.id}")
         if self.cfg.fusion_views == 0:
             self.builder.add(kf.id, keyframe_cloud(kf.image_left, disp, self.camera, self.cfg))
             return
@@ -70,7 +92,7 @@ class MapFusion:
         been inserted before it."""
         if view.image_left is None or view.image_right is None:
             raise ValueError(f"map view of frame {view.frame_index} carries no stereo pair")
-        disp = self._disparity(view.image_left, view.image_right)
+        disp = self._disparity(view.image_left, view.image_right, None, f"map view of frame {view.frame_index}")
         if self.cfg.fusion_views == 0:
             self.builder.add_view(view.ref_kf_id, view.T_kf_c,
                                   keyframe_cloud(view.image_left, disp, self.camera, self._view_cfg))

@@ -30,8 +30,9 @@ def _plane_view(Z: float, dz: float, noise_px: float = 0.0, seed: int = 0) -> De
 
 
 def _cfg(**kw) -> MappingConfig:
+    # refine_window_px None: these disparities are set by hand, not matched on the images
     base = dict(max_depth_m=30.0, max_depth_std_m=0.5, disparity_std_px=0.25, pixel_stride=4,
-                keyframe_voxel_size=0.01, max_points_per_keyframe=None)
+                keyframe_voxel_size=0.01, max_points_per_keyframe=None, refine_window_px=None)
     return MappingConfig(**{**base, **kw})
 
 
@@ -133,7 +134,7 @@ def test_map_views_follow_their_keyframes_pose_and_wait_for_the_keyframes_after_
     mf = MapFusion(_cfg(fusion_views=W, max_depth_std_m=None), StereoConfig(), CAM)
     # a map view's disparity is SGBM's on its pair: here the plane's, exactly, from the view's depth
     disparities = iter(np.full((CAM.height, CAM.width), FB / (20.0 - 0.4 * i - 0.2), np.float32) for i in range(6))
-    monkeypatch.setattr(mf, "_disparity", lambda left, right: next(disparities))
+    monkeypatch.setattr(mf._matcher(), "compute_disparity", lambda left, right: next(disparities))
     T_kf_c = make_T(np.eye(3), [0.0, 0.0, 0.2])
     for i in range(6):
         mf.insert(_kf(i, 20.0))
@@ -152,6 +153,45 @@ def test_map_views_follow_their_keyframes_pose_and_wait_for_the_keyframes_after_
     assert cKDTree(pts + [1.0, 0.0, 0.0]).query(moved)[0].max() < 1e-3
     mf.builder.remove(5)                                                    # a keyframe takes its views along
     assert mf.builder.n_views == 5 and 5 not in mf.builder
+
+
+def test_map_fusion_refines_a_keyframes_disparity_with_its_right_image(caplog):
+    """A rendered planar scene through MapFusion: with the keyframe's right image its SGBM
+    disparity is refined (mapping.refine_window_px) and the cloud's depths come closer to the
+    truth (median error 4.4 -> 2.6 cm, measured); a keyframe without one enters unrefined, with
+    one warning."""
+    import logging
+    from types import SimpleNamespace
+
+    from forestslam.testing.planar_scene import forest_like_scene, small_camera
+    from frontend.config import StereoConfig
+    from frontend.geometry import project
+    from frontend.stereo import StereoMatcher
+    from mapping.stage import MapFusion
+
+    cam = small_camera()
+    frame, depth = forest_like_scene(0).render_stereo(cam, np.eye(4))
+    disp = StereoMatcher(StereoConfig(), cam).compute_disparity(frame.left, frame.right)
+
+    def depth_errors(refine, right):
+        cfg = _cfg(fusion_views=0, max_depth_std_m=None, pixel_stride=2, keyframe_voxel_size=0.001,
+                   refine_window_px=refine)
+        mf = MapFusion(cfg, StereoConfig(), cam)
+        mf.insert(SimpleNamespace(id=0, T_w_c=np.eye(4), image_left=frame.left, image_right=right, disparity=disp))
+        pts = np.asarray(mf.fuse({0: np.eye(4)}).points)
+        uv = np.rint(project(cam.K, pts)).astype(int)
+        return np.abs(pts[:, 2] - depth[uv[:, 1], uv[:, 0]])
+
+    plain = depth_errors(None, frame.right)
+    refined = depth_errors(7, frame.right)
+    assert len(refined) > 0.8 * len(plain)
+    assert np.median(refined) < 0.7 * np.median(plain)
+    with caplog.at_level(logging.WARNING, logger="mapping.stage"):
+        unrefined = depth_errors(7, None)
+    np.testing.assert_array_equal(unrefined, plain)
+    assert sum("no right image" in r.getMessage() for r in caplog.records) == 1
+    with pytest.raises(ValueError, match="odd"):
+        MappingConfig(refine_window_px=6)
 
 
 def test_map_views_are_frames_tracked_against_their_keyframe_every_interval_frames():

@@ -283,3 +283,43 @@ def test_disparity_refinement_ignores_the_right_cameras_exposure(rendered):
     smooth = _smooth_mask(depth)
     both = np.isfinite(disp) & np.isfinite(d_bright) & smooth
     assert np.median(np.abs(d_bright - gt)[both]) < 1.2 * np.median(np.abs(disp - gt)[both])
+
+
+def test_dense_refinement_removes_sgbm_subpixel_error_and_keeps_most_pixels(rendered):
+    """The map's dense Lucas-Kanade refinement on the planar test scene: median |disparity error|
+    0.085 -> 0.028 px (measured), unbiased, at least 90 % of SGBM's pixels kept."""
+    frame, depth = rendered
+    sm = StereoMatcher(StereoConfig(), CAM)
+    disp = sm.compute_disparity(frame.left, frame.right)
+    ref = sm.refine(frame.left, frame.right, disp, window=7)
+    gt = CAM.fx * CAM.baseline / depth
+    assert ref.dtype == np.float32 and ref.shape == disp.shape
+    assert not np.any(np.isfinite(ref) & ~np.isfinite(disp))          # invalid pixels stay invalid
+    assert np.isfinite(ref).sum() > 0.9 * np.isfinite(disp).sum()
+    both = np.isfinite(ref) & np.isfinite(gt)
+    e_sgbm, e_ref = (disp - gt)[both], (ref - gt)[both]
+    assert np.median(np.abs(e_ref)) < 0.5 * np.median(np.abs(e_sgbm))
+    assert abs(np.median(e_ref)) < 0.01
+
+
+def test_dense_refinement_finds_a_known_subpixel_shift_whatever_the_right_images_offset():
+    """A texture and its copy shifted by exactly 12.3 px: from 12 px everywhere the refinement
+    lands within 0.05 px (median), the same whether or not the right image is 25 grey levels
+    brighter (each patch's offset is estimated), and NaN pixels stay NaN."""
+    from frontend.stereo import refine_disparity
+
+    tex = noise_texture(np.random.default_rng(1), 256)[:120, :200]
+    h, w = tex.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    right = cv2.remap(tex, u + np.float32(12.3), v, cv2.INTER_CUBIC)      # right(x) = left(x + 12.3)
+    start = np.full((h, w), 12.0, np.float32)
+    start[:, :10] = np.nan
+    inner = (slice(10, h - 10), slice(30, w - 30))
+    a = refine_disparity(tex, right, start, window=7)
+    b = refine_disparity(tex, right + 25.0, start, window=7)
+    assert np.isfinite(a[inner]).all()
+    assert np.median(np.abs(a[inner] - 12.3)) < 0.05
+    assert np.max(np.abs(a[inner] - b[inner])) < 1e-3
+    assert not np.isfinite(a[:, :10]).any() and not np.isfinite(b[:, :10]).any()
+    with pytest.raises(ValueError, match="odd"):
+        refine_disparity(tex, right, start, window=6)

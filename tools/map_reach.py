@@ -38,11 +38,12 @@ def _mesh_disparity(mesh, T_w_c: np.ndarray, camera) -> np.ndarray:
 
 
 def _frames(bag: Path, every: int, view_every: int | None, max_frames: int | None, mesh=None):
-    """Keyframes (rectified left RGB, disparity, ground-truth pose T_w_c of the rectified left
-    camera) of every `every`-th frame, map views (rectified left and right RGB, pose, index of the
-    keyframe before it) of every `view_every`-th frame in between, and the rectified camera; a
-    keyframe's disparity is SGBM's, or the `mesh`'s exact one when given (a map view's is always
-    SGBM's, computed by MapFusion as in a run)."""
+    """Keyframes (rectified left and right RGB, disparity, ground-truth pose T_w_c of the rectified
+    left camera) of every `every`-th frame, map views (rectified left and right RGB, pose, index of
+    the keyframe before it) of every `view_every`-th frame in between, and the rectified camera; a
+    keyframe's disparity is SGBM's, or the `mesh`'s exact one when given (then without the right
+    image: exact disparities are not refined; a map view's is always SGBM's, computed by MapFusion
+    as in a run)."""
     import cv2
     from tqdm import tqdm
 
@@ -70,7 +71,10 @@ def _frames(bag: Path, every: int, view_every: int | None, max_frames: int | Non
             views.append((f.left, f.right, T, len(kfs) - 1))
             continue
         gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (f.left, f.right))
-        kfs.append((f.left, stereo.compute_disparity(gl, gr) if mesh is None else _mesh_disparity(mesh, T, camera), T))
+        if mesh is None:
+            kfs.append((f.left, f.right, stereo.compute_disparity(gl, gr), T))
+        else:
+            kfs.append((f.left, None, _mesh_disparity(mesh, T, camera), T))
     return kfs, views, camera, cfg
 
 
@@ -82,15 +86,17 @@ def _map(kfs, views, camera, cfg, stereo_cfg):
     from frontend.types import MapView
     from mapping.stage import MapFusion
 
+    if any(right is None for _, right, _, _ in kfs):      # exact disparities: nothing to refine
+        cfg = cfg.model_copy(update={"refine_window_px": None})
     mf = MapFusion(cfg, stereo_cfg, camera)
     after: dict[int, list] = {}
     for left, right, T, i in views if cfg.view_interval else []:     # view_interval=null: none
         after.setdefault(i, []).append((left, right, T))
-    for i, (img, d, T) in enumerate(kfs):
-        mf.insert(SimpleNamespace(id=i, T_w_c=T, image_left=img, image_right=None, disparity=d))
+    for i, (img, right, d, T) in enumerate(kfs):
+        mf.insert(SimpleNamespace(id=i, T_w_c=T, image_left=img, image_right=right, disparity=d))
         for left, right, Tv in after.get(i, []):
             mf.insert_view(MapView(0, 0.0, i, inv_T(T) @ Tv, Tv, left, right))
-    return np.asarray(mf.fuse({i: T for i, (_, _, T) in enumerate(kfs)}).points)
+    return np.asarray(mf.fuse({i: T for i, (*_, T) in enumerate(kfs)}).points)
 
 
 def main() -> int:
@@ -116,7 +122,7 @@ def main() -> int:
     G, N, mesh = read_gt(a.bag.with_suffix(".gt_map.ply"), a.bag.with_suffix(".gt_mesh.ply"))
     kfs, views, camera, full = _frames(a.bag, a.every, a.view_every, a.max_frames, mesh if a.depth == "mesh" else None)
     base = full.mapping
-    poses = np.stack([T for _, _, T in kfs])
+    poses = np.stack([T for *_, T in kfs])
     sub = poses[np.unique(np.linspace(0, len(poses) - 1, min(a.views, len(poses))).round().astype(int))]
     seen = {r: (raycast_visibility_mask(G, sub, camera, r, mesh) if a.visibility == "raycast"
                 else visibility_mask(G, sub, camera, r)) for r in a.ranges}
