@@ -50,6 +50,8 @@ class MappingConfig(BaseModel):
     max_points_per_keyframe: int | None = Field(40000, gt=0)  # memory bound per keyframe (15 bytes a point)
     # --- fusion (mapping.fusion.MapBuilder.fuse) ----------------------------------------------
     voxel_size: float = Field(0.05, gt=0)
+    # statistical: neighbour distances over the range to the nearest keyframe (far surfaces are sparse,
+    # not outliers: F@10cm within 15 m rose at both resolutions, docs/experiments.md)
     outlier_removal: Literal["statistical", "radius", "none"] = "statistical"
     statistical_nb_neighbors: int = Field(20, ge=1)
     statistical_std_ratio: float = Field(2.0, gt=0)

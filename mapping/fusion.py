@@ -25,6 +25,9 @@ from mapping.voxel import VoxelAccumulator
 
 log = logging.getLogger(__name__)
 
+_KNN_CHUNK = 1 << 18        # points whose neighbours are searched at once (statistical outlier removal)
+_MIN_RANGE_M = 0.1          # ranges below this count as this (points at a camera)
+
 
 class MapFileError(ValueError):
     """A map file that is missing, empty or unreadable (the message names the file)."""
@@ -186,7 +189,7 @@ def finish_map(acc: VoxelAccumulator, cfg: MappingConfig, camera_positions: np.n
     stats.n_input_points = acc.n_points
     pts_w, col_w, _ = acc.result()
     stats.n_voxel_points = len(pts_w)
-    keep = inlier_indices(pts_w, cfg)        # on positions only: colours join afterwards (memory)
+    keep = inlier_indices(pts_w, cfg, camera_positions)   # on positions only: colours join afterwards (memory)
     if keep is not None:
         pts_w, col_w = pts_w[keep], col_w[keep]
     pcd = to_o3d(pts_w, col_w)
@@ -200,26 +203,39 @@ def finish_map(acc: VoxelAccumulator, cfg: MappingConfig, camera_positions: np.n
     return pcd
 
 
-def inlier_indices(points: np.ndarray, cfg: MappingConfig) -> np.ndarray | None:
+def inlier_indices(points: np.ndarray, cfg: MappingConfig,
+                   camera_positions: np.ndarray | None = None) -> np.ndarray | None:
     """Indices of the points that survive `cfg.outlier_removal` (None: keep all).
 
-    statistical: mean distance to the `statistical_nb_neighbors` nearest points within
-    `statistical_std_ratio` standard deviations of the cloud's average; radius: at least
-    `radius_nb_points` neighbours within `radius_m` (Open3D)."""
+    statistical: each point's mean distance to its `statistical_nb_neighbors` nearest points,
+    divided by its range to the nearest of `camera_positions` (a stereo map's point spacing grows
+    with range, so a far surface is not an outlier for being sparse; plain distances without
+    camera positions), within `statistical_std_ratio` standard deviations of the cloud's average;
+    radius: at least `radius_nb_points` neighbours within `radius_m` (Open3D)."""
     n = len(points)
     if cfg.outlier_removal == "none" or n == 0:
         return None
-    pcd = to_o3d(points)
     if cfg.outlier_removal == "statistical":
-        if n <= cfg.statistical_nb_neighbors:
+        k = cfg.statistical_nb_neighbors
+        if n <= k:
             return None
-        _, ind = pcd.remove_statistical_outlier(nb_neighbors=cfg.statistical_nb_neighbors,
-                                                std_ratio=cfg.statistical_std_ratio)
-    elif cfg.outlier_removal == "radius":
-        _, ind = pcd.remove_radius_outlier(nb_points=cfg.radius_nb_points, radius=cfg.radius_m)
-    else:  # guarded by the config's Literal
-        raise ValueError(f"unknown mapping.outlier_removal {cfg.outlier_removal!r}")
-    return np.asarray(ind, dtype=np.int64)
+        P = np.asarray(points, np.float64)
+        tree = cKDTree(P)
+        cams = None if camera_positions is None or len(camera_positions) == 0 else \
+            cKDTree(np.asarray(camera_positions, float).reshape(-1, 3))
+        spread = np.empty(n)
+        for a in range(0, n, _KNN_CHUNK):                   # bounded memory: k distances a point
+            chunk = P[a:a + _KNN_CHUNK]
+            d, _ = tree.query(chunk, k=k + 1)             # the point itself first
+            spread[a:a + len(chunk)] = d[:, 1:].mean(axis=1)
+            if cams is not None:
+                spread[a:a + len(chunk)] /= np.maximum(cams.query(chunk)[0], _MIN_RANGE_M)
+        keep = spread <= spread.mean() + cfg.statistical_std_ratio * spread.std()
+        return np.flatnonzero(keep).astype(np.int64)
+    if cfg.outlier_removal == "radius":
+        _, ind = to_o3d(points).remove_radius_outlier(nb_points=cfg.radius_nb_points, radius=cfg.radius_m)
+        return np.asarray(ind, dtype=np.int64)
+    raise ValueError(f"unknown mapping.outlier_removal {cfg.outlier_removal!r}")   # guarded by the config's Literal
 
 
 def remove_outliers(pcd: o3d.geometry.PointCloud, cfg: MappingConfig) -> o3d.geometry.PointCloud:

@@ -628,3 +628,35 @@ def test_slam_bag_in_each_format_reads_back_with_anyreader(tmp_path, fmt):
     assert cloud.width == 321 and [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"]
     xyz = np.frombuffer(bytes(cloud.data), dtype=np.float32).reshape(-1, 4)[:, :3]
     np.testing.assert_allclose(xyz, pts)
+
+
+def test_statistical_outlier_removal_keeps_far_sparse_surfaces_and_drops_isolated_points():
+    """A near wall sampled at 1 cm and a far one at 15 cm (the spacing of one pixel grid at 1 m and
+    15 m) with 5 points floating between them: neighbour distances over the range to the camera
+    keep both walls whole and drop the 5; plain distances call the far wall's points outliers
+    (measured: 31 % of them dropped)."""
+    from mapping.fusion import inlier_indices
+
+    def wall(z, n, spacing):
+        g = (np.arange(n) - n / 2) * spacing
+        x, y = np.meshgrid(g, g)
+        return np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)])
+
+    near, far = wall(1.0, 80, 0.01), wall(15.0, 12, 0.15)
+    rng = np.random.default_rng(0)
+    floating = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 5), rng.uniform(5, 9, 5)])
+    P = np.vstack([near, far, floating])
+    is_far = np.arange(len(P)) >= len(near)
+    is_far[-5:] = False
+
+    def kept(cameras):
+        k = np.zeros(len(P), bool)
+        k[inlier_indices(P, MappingConfig(), cameras)] = True
+        return k
+
+    by_range = kept(np.zeros((1, 3)))
+    assert by_range[:-5].all() and not by_range[-5:].any()
+    plain = kept(None)
+    assert plain[:len(near)].all() and not plain[-5:].any()
+    assert plain[is_far].mean() < 0.8
+    assert inlier_indices(P, MappingConfig(outlier_removal="none"), None) is None
