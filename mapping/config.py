@@ -33,7 +33,7 @@ class MappingConfig(BaseModel):
     fusion_max_disparity_diff_px: float = Field(1.0, gt=0)  # a neighbour agrees within this disparity
     # map views: a frame tracked against its keyframe this many frames after the last keyframe or
     # map view is made a cloud too (SGBM in MapFusion), fused over the keyframes around it. Off: at
-    # 960x600 4 raised F@10cm within 15 m 0.777 -> 0.790 but the accuracy median 1.78 -> 1.98 cm and
+    # 960x600 4 raised F@10cm within 15 m 0.804 -> 0.812 but the accuracy median 1.53 -> 1.75 cm and
     # cost 3.1 -> 2.7 frames/s (docs/experiments.md)
     view_interval: int | None = Field(None, ge=1)
     # a map view's points meet this depth-error cap instead of max_depth_std_m (None: the same);
