@@ -226,10 +226,10 @@ def inlier_indices(points: np.ndarray, cfg: MappingConfig,
         spread = np.empty(n)
         for a in range(0, n, _KNN_CHUNK):                   # bounded memory: k distances a point
             chunk = P[a:a + _KNN_CHUNK]
-            d, _ = tree.query(chunk, k=k + 1)             # the point itself first
+            d, _ = tree.query(chunk, k=k + 1, workers=-1)  # the point itself first; every core
             spread[a:a + len(chunk)] = d[:, 1:].mean(axis=1)
             if cams is not None:
-                spread[a:a + len(chunk)] /= np.maximum(cams.query(chunk)[0], _MIN_RANGE_M)
+                spread[a:a + len(chunk)] /= np.maximum(cams.query(chunk, workers=-1)[0], _MIN_RANGE_M)
         keep = spread <= spread.mean() + cfg.statistical_std_ratio * spread.std()
         return np.flatnonzero(keep).astype(np.int64)
     if cfg.outlier_removal == "radius":
