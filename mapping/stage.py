@@ -69,8 +69,8 @@ class MapFusion:
             return disparity
         if right is None:
             if not self._warned_unrefined:
-                log.warning("%s carries no right image: its disparity enters the map unrefined "
-                            "(mapping.refine_window_px needs the pair), and so may later ones'", what)
+                log.warning("%s carries no right image: its disparity, and that of any later one without, "
+                            "enters the map unrefined (mapping.refine_window_px needs the pair)", what)
                 self._warned_unrefined = True
             return disparity
         return self._matcher().refine(left, right, disparity, self.cfg.refine_window_px)
