@@ -161,7 +161,9 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
             from forestslam.tracking_process import TrackingProcess
 
             tracking = stack.enter_context(TrackingProcess(cfg, bag, seq.calibration))
-        fe = _make_frontend(cfg)
+        # LoopClosing's matcher: the tracking process's front end when there is one (this process then
+        # loads no network), else the front end here, which tracks too
+        fe = _make_frontend(cfg) if tracking is None else tracking.matcher()
         if atomic:
             check_output_folder(out, overwrite)
 
@@ -667,17 +669,15 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
     writer = None if record is None else RecordWriter(record, cfg.loop.store_float16)
     try:
         if tracking is not None:
-            from forestslam.tracking_process import one_torch_thread
-
-            log.info("Tracking runs in its own process, ahead of the other stages (concurrent: false for one "
-                     "process)")
-            with one_torch_thread():
-                _track_sequence(seq, st, state, tracking, progress, recorder, writer)
+            log.info("Tracking runs in its own process, ahead of the other stages, and matches for LoopClosing "
+                     "there (concurrent: false for one process)")
+            _track_sequence(seq, st, state, tracking, progress, recorder, writer)
             tracking_stats = dict(tracking.summary.stats)
             seq.stats.update(tracking.summary.sequence_stats)
             seq.metadata.update(tracking.summary.sequence_metadata)
             # both processes at once: this one's memory now (it grows over the run) + the tracker's peak
-            state.tracking_rss_mb = _current_rss_mb() + tracking.summary.peak_rss_mb
+            # (asked now: it matched for LoopClosing after its last frame)
+            state.tracking_rss_mb = _current_rss_mb() + tracking.matcher().peak_rss_mb()
         else:
             from forestslam.tracking_process import track_frames
 

@@ -1,7 +1,7 @@
 """Tracking in a process of its own, ahead of the other stages (ORB-SLAM3's Tracking thread).
 
 Tracking's output flows one way: every FrameResult, with its Keyframe packet when it makes one,
-goes to LocalMapping, LoopClosing and MapFusion, and nothing comes back (the tracker chains its
+goes to LocalMapping, LoopClosing and MapFusion, and no state comes back (the tracker chains its
 own odometry). So the stages can run side by side and give exactly the numbers of the sequential
 order, only sooner: while the back end optimises one keyframe's window, the tracker already
 follows the next frames. A thread would not do: GTSAM keeps Python's GIL for a whole
@@ -10,17 +10,19 @@ process reads the sequence itself, rectifies, degrades and tracks, and sends its
 a bounded queue (a slow back end holds tracking back instead of filling memory); its log
 records go to the run's log through the same queue. Errors in it (a corrupt bag) are raised
 again in the run's process, as they were.
+
+LoopClosing's feature matching is done here too, on request (`RemoteMatcher`, answered between
+frames by the front end that tracks): the networks are loaded once, in this process, and the
+run's process never imports torch (a second copy of torch and the networks was 0.8 GB).
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import multiprocessing as mp
 import pickle
 import queue
 import resource
-import sys
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -115,7 +117,80 @@ class _ToQueue(logging.Handler):
             pass
 
 
-def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q) -> None:
+def _picklable(e: BaseException) -> BaseException:
+    """`e`, or its text when it does not pickle (the queues pickle in a background thread)."""
+    try:
+        pickle.dumps(e)
+        return e
+    except Exception:
+        return RuntimeError(f"{type(e).__name__}: {e}")
+
+
+class _Stopped(Exception):
+    """The run's process has no more use for the tracking process."""
+
+
+class _MatchServer:
+    """LoopClosing's matching in the tracking process: (request number, features, features) in,
+    ("matches", number, the front end's Matches) out, or ("error", number, exception); (number,
+    None, None) asks for this process's peak memory ("rss", number, MB)."""
+
+    def __init__(self, frontend, requests, replies) -> None:
+        self.frontend, self.requests, self.replies = frontend, requests, replies
+
+    def _answer(self, msg) -> None:
+        n, f0, f1 = msg
+        if f0 is None:                # not a match: this process's peak memory so far
+            self.replies.put(("rss", n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0))
+            return
+        try:
+            self.replies.put(("matches", n, self.frontend.match(f0, f1)))
+        except Exception as e:        # noqa: BLE001 - raised in the run's process
+            self.replies.put(("error", n, _picklable(e)))
+
+    def serve(self) -> None:
+        """Answer every request waiting now."""
+        while True:
+            try:
+                msg = self.requests.get_nowait()
+            except queue.Empty:
+                return
+            if msg is None:           # the run's process is done (or gave up): stop tracking
+                raise _Stopped
+            self._answer(msg)
+
+    def put(self, q, item) -> None:
+        """`q.put(item)`, answering requests while the queue is full (the run's process may be
+        waiting for matches before it takes the next frame)."""
+        while True:
+            self.serve()
+            try:
+                q.put(item, timeout=0.02)
+                return
+            except queue.Full:
+                _check_parent()
+
+    def serve_until_stopped(self) -> None:
+        """Answer requests until the run's process says it is done (None)."""
+        while True:
+            try:
+                msg = self.requests.get(timeout=1.0)
+            except queue.Empty:
+                _check_parent()
+                continue
+            if msg is None:
+                return
+            self._answer(msg)
+
+
+def _check_parent() -> None:
+    """Stop when the run's process is gone (killed: it could not say so)."""
+    parent = mp.parent_process()
+    if parent is not None and not parent.is_alive():
+        raise _Stopped
+
+
+def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, requests, replies) -> None:
     root = logging.getLogger()
     root.handlers[:] = [_ToQueue(q)]
     root.setLevel(log_level)
@@ -127,36 +202,23 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q) 
 
         cfg = config_from_dict(cfg_dict)
         seq = open_sequence(Path(bag), cfg.dataset, calibration=calibration)
-        tracker = Tracker(_make_frontend(cfg), seq.calibration.rectified_camera, cfg.stereo, cfg.odometry)
+        frontend = _make_frontend(cfg)
+        server = _MatchServer(frontend, requests, replies)
+        tracker = Tracker(frontend, seq.calibration.rectified_camera, cfg.stereo, cfg.odometry)
         for t in track_frames(cfg, seq, tracker):
             t.frame = None
             if t.result is not None:
                 t.result.disparity = None          # a keyframe keeps its own for MapFusion
-            q.put(("frame", t))
-        q.put(("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata),
-                                      resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)))
-    except BaseException as e:        # noqa: BLE001 - everything goes back to the run's process
-        try:                          # the queue pickles in a background thread: try it here first
-            pickle.dumps(e)
-        except Exception:             # an exception that does not pickle: its text
-            e = RuntimeError(f"{type(e).__name__}: {e}")
-        q.put(("error", e, traceback.format_exc()))
-
-
-@contextlib.contextmanager
-def one_torch_thread():
-    """This process's torch on one thread meanwhile (when torch is loaded): the tracking process
-    has the cores for its networks, the loop closer's matcher here takes one."""
-    torch = sys.modules.get("torch")
-    if torch is None:
-        yield
+            server.put(q, ("frame", t))
+        server.put(q, ("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata),
+                                              resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)))
+        server.serve_until_stopped()
+    except _Stopped:
         return
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+    except BaseException as e:        # noqa: BLE001 - everything goes back to the run's process
+        e = _picklable(e)
+        replies.put(("error", -1, e))  # a matcher waiting for an answer gets the error too
+        q.put(("error", e, traceback.format_exc()))
 
 
 class TrackingProcess:
@@ -166,10 +228,14 @@ class TrackingProcess:
     def __init__(self, cfg, bag: Path, calibration) -> None:
         ctx = mp.get_context("spawn")       # fork would copy torch's thread pools in an unknown state
         self._q = ctx.Queue(maxsize=QUEUE_FRAMES)
+        self._requests, self._replies = ctx.Queue(), ctx.Queue()      # RemoteMatcher's
         self._proc = ctx.Process(target=_worker, name="forest-slam-tracking", daemon=True,
                                  args=(cfg.model_dump(mode="json"), str(bag), calibration,
                                        # the run log keeps INFO (it is set up after this starts), -v debug
-                                       min(logging.INFO, logging.getLogger().getEffectiveLevel()), self._q))
+                                       min(logging.INFO, logging.getLogger().getEffectiveLevel()), self._q,
+                                       self._requests, self._replies))
+        self._features = cfg.features.name
+        self._matcher: RemoteMatcher | None = None
         self.summary: TrackingSummary | None = None
 
     def __enter__(self) -> "TrackingProcess":
@@ -178,9 +244,19 @@ class TrackingProcess:
 
     def __exit__(self, *exc) -> None:
         if self._proc.is_alive():
+            self._requests.put(None)        # the matcher's server ends, then the process
+            self._proc.join(timeout=10)
+        if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=10)
-        self._q.close()
+        for q in (self._q, self._requests, self._replies):
+            q.close()
+
+    def matcher(self) -> "RemoteMatcher":
+        """The tracking process's front end as a matcher for LoopClosing (one for the process)."""
+        if self._matcher is None:
+            self._matcher = RemoteMatcher(self)
+        return self._matcher
 
     def __iter__(self) -> Iterator[Tracked]:
         while True:
@@ -203,3 +279,39 @@ class TrackingProcess:
             else:                               # "error": raised here as it was raised there
                 log.debug("tracking process failed:\n%s", msg[2])
                 raise msg[1]
+
+
+class RemoteMatcher:
+    """The front end of a TrackingProcess as LoopClosing's matcher (`match`, `descriptor_kind`):
+    each `match` is answered by the tracking process between two frames, with the networks that
+    track, so the matches are those of a run in one process."""
+
+    def __init__(self, process: TrackingProcess) -> None:
+        from frontend.features import _entry
+
+        self._proc = process
+        self.descriptor_kind = _entry(process._features).load().descriptor_kind     # no network loaded
+        self._n = 0
+
+    def match(self, f0, f1):
+        return self._ask(f0, f1)
+
+    def peak_rss_mb(self) -> float:
+        """The tracking process's peak memory so far (MB): it matches after its last frame too."""
+        return float(self._ask(None, None))
+
+    def _ask(self, f0, f1):
+        self._n += 1
+        self._proc._requests.put((self._n, f0, f1))
+        while True:
+            try:
+                kind, n, payload = self._proc._replies.get(timeout=1.0)
+            except queue.Empty:
+                if not self._proc._proc.is_alive():
+                    raise RuntimeError(f"the tracking process ended (exit code {self._proc._proc.exitcode}) "
+                                       f"while LoopClosing waited for its matches") from None
+                continue
+            if kind == "error":
+                raise payload
+            if n == self._n:
+                return payload

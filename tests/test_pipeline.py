@@ -60,6 +60,7 @@ def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run
     # the default run tracks in a process of its own; --sequential runs every stage in this one
     out, metrics = run
     assert "Tracking runs in its own process" in (out / "run.log").read_text()
+    assert "matches for LoopClosing there" in (out / "run.log").read_text()
     assert "frame 0: initialised" in (out / "run.log").read_text()        # the tracker's log reaches run.log
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800",
                                                       "eval.compare_ba=true", "mapping.view_interval=4",
@@ -76,6 +77,74 @@ def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run
 
     assert local_ba(tmp_path / "seq") == local_ba(out)
     assert _without_timings(seq_metrics) == _without_timings(metrics)
+
+
+def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag):
+    """In a concurrent run LoopClosing matches through the tracking process (RemoteMatcher): the
+    same matches as the front end gives here, asked while it tracks and after its last frame,
+    and no network is loaded in the run's process for it."""
+    from forestslam.datasets.sequence import open_sequence
+    from forestslam.pipeline import _make_frontend
+    from forestslam.tracking_process import TrackingProcess
+
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
+    seq = open_sequence(tiny_bag, cfg.dataset)
+    local = _make_frontend(cfg)
+    with TrackingProcess(cfg, tiny_bag, seq.calibration) as tracking:
+        remote = tracking.matcher()
+        assert remote.descriptor_kind == local.descriptor_kind == "binary"
+        keyframes, during = [], None
+        for t in tracking:
+            if t.result is not None and t.result.keyframe is not None:
+                keyframes.append(t.result.keyframe.features)
+            if len(keyframes) == 2 and during is None:
+                during = remote.match(keyframes[0], keyframes[1])
+        after = remote.match(keyframes[0], keyframes[-1])
+        assert tracking.matcher() is remote
+        assert remote.peak_rss_mb() >= tracking.summary.peak_rss_mb > 100
+    assert len(keyframes) >= 3 and len(during) > 50
+    for got, (a, b) in ((during, (0, 1)), (after, (0, -1))):
+        want = local.match(keyframes[a], keyframes[b])
+        np.testing.assert_array_equal(got.idx0, want.idx0)
+        np.testing.assert_array_equal(got.idx1, want.idx1)
+        np.testing.assert_array_equal(got.confidence, want.confidence)
+
+
+def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
+    """A run killed outright (SIGKILL: no chance to say so) leaves no tracking process behind: it
+    notices its parent is gone while it waits to hand over a frame."""
+    import signal
+    import time
+
+    script = tmp_path / "killed.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "from forestslam.config import load_config\n"
+        "from forestslam.paths import config_path\n"
+        "from forestslam.datasets.sequence import open_sequence\n"
+        "from forestslam.tracking_process import TrackingProcess\n"
+        "if __name__ == '__main__':\n"          # the spawned child imports this file again
+        "    cfg = load_config(config_path('synthetic.yaml'), ['features.name=orb+bf'])\n"
+        "    bag = sys.argv[1]\n"
+        "    tp = TrackingProcess(cfg, bag, open_sequence(bag, cfg.dataset).calibration).__enter__()\n"
+        "    next(iter(tp))\n"                   # it tracks; nobody takes its frames from now on
+        "    open(sys.argv[2], 'w').write(str(tp._proc.pid))\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n")
+    pid_file, log_file = tmp_path / "child.pid", tmp_path / "killed.log"
+    with open(log_file, "w") as log:      # not a pipe: the child would hold it open
+        res = subprocess.run([sys.executable, str(script), str(tiny_bag), str(pid_file)], stdout=log, stderr=log,
+                             timeout=300)
+    assert res.returncode == -signal.SIGKILL, log_file.read_text()
+    child = int(pid_file.read_text())
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.5)
+    os.kill(child, signal.SIGKILL)
+    pytest.fail(f"the tracking process {child} outlived its killed run by 60 s")
 
 
 def test_local_ba_is_written_per_keyframe(run):
