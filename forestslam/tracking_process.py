@@ -287,10 +287,10 @@ class RemoteMatcher:
     track, so the matches are those of a run in one process."""
 
     def __init__(self, process: TrackingProcess) -> None:
-        from frontend.features import _entry
+        from frontend.features import descriptor_kind
 
         self._proc = process
-        self.descriptor_kind = _entry(process._features).load().descriptor_kind     # no network loaded
+        self.descriptor_kind = descriptor_kind(process._features)
         self._n = 0
 
     def match(self, f0, f1):

@@ -65,6 +65,11 @@ def presets(name: str) -> list[str]:
     return list(_entry(name).presets)
 
 
+def descriptor_kind(name: str) -> str:
+    """"float" or "binary": the descriptors of front end `name` (its class is imported, no network loaded)."""
+    return _entry(name).load().descriptor_kind
+
+
 def _entry(name: str) -> _Entry:
     try:
         return _REGISTRY[name]
