@@ -586,8 +586,11 @@ def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[s
                       {"source": "lidar" if st.map_fusion is None else
                        ("both" if st.lidar_map is not None else "stereo")})
     accs: dict[str, Any] = {}
+    stats: dict[str, Any] = {}      # each map's keyframe counts (mapping.fusion.FusionStats), for its log line
     if st.map_fusion is not None:
-        accs = {name: st.map_fusion.accumulate(kf_poses_by_name[name]) for name in names}
+        for name in names:
+            accs[name] = st.map_fusion.accumulate(kf_poses_by_name[name])
+            stats[name] = st.map_fusion.builder.stats
         b = st.map_fusion.builder
         fused.info["stereo_clouds"] = {"keyframes": len(b), "map_views": b.n_views}   # mapping.view_interval
     if st.lidar_map is not None:
@@ -603,7 +606,7 @@ def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[s
     for name in names:
         kf = fused.keyframe_poses[name]
         centres = np.stack([T[:3, 3] for T in kf.values()]) if kf else None
-        fused.maps[name] = finish_map(accs[name], cfg.mapping, centres)
+        fused.maps[name] = finish_map(accs[name], cfg.mapping, centres, stats.get(name))
     return fused
 
 

@@ -50,6 +50,7 @@ def test_run_writes_every_output(run):
     # frames between keyframes made map views too (mapping.view_interval), and the replay tests redo them
     assert metrics["map"]["stereo_clouds"]["keyframes"] == metrics["keyframes"]
     assert metrics["map"]["stereo_clouds"]["map_views"] > 0
+    assert f"map fusion: {metrics['keyframes']} keyframes" in (out / "run.log").read_text()   # both maps' lines
     assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
     t = metrics["timings"]       # the SLAM result (to the fused map) comes before evaluation and outputs
     assert 0 < t["slam_s"] < t["total_s"] and t["slam_fps"] > t["fps"] and t["map_fusion_ms"]["n"] == 1
