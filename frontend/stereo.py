@@ -46,7 +46,7 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
                      iterations: int = 2, max_step_px: float = 1.0) -> np.ndarray:
     """A dense disparity map refined to sub-pixel accuracy by Lucas-Kanade along the rows.
 
-    SGBM's sub-pixel step is biased (about -0.1 px on our forests, see tools/stereo_bias.py) and
+    SGBM's sub-pixel step is biased (about -0.1 px on our forests: tools/map_disparity_error.py) and
     coarse; here each valid pixel's disparity is the one that best aligns its `window` x `window`
     patch of the left grey image with the right one, a constant disparity over the patch and the
     patch's brightness offset estimated along (zero-mean residuals). All patches at once: with R
