@@ -53,7 +53,6 @@ class TrackingSummary:
     stats: dict[str, int] = field(default_factory=dict)          # the tracker's counters
     sequence_stats: dict[str, Any] = field(default_factory=dict)
     sequence_metadata: dict[str, Any] = field(default_factory=dict)
-    peak_rss_mb: float = 0.0
 
 
 def map_view_interval(cfg) -> int | None:
@@ -210,8 +209,7 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, 
             if t.result is not None:
                 t.result.disparity = None          # a keyframe keeps its own for MapFusion
             server.put(q, ("frame", t))
-        server.put(q, ("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata),
-                                              resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)))
+        server.put(q, ("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata))))
         server.serve_until_stopped()
     except _Stopped:
         return

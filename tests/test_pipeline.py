@@ -100,9 +100,11 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag):
                 keyframes.append(t.result.keyframe.features)
             if len(keyframes) == 2 and during is None:
                 during = remote.match(keyframes[0], keyframes[1])
+                rss_during = remote.peak_rss_mb()
         after = remote.match(keyframes[0], keyframes[-1])
         assert tracking.matcher() is remote
-        assert remote.peak_rss_mb() >= tracking.summary.peak_rss_mb > 100
+        assert tracking.summary is not None
+        assert remote.peak_rss_mb() >= rss_during > 100          # a peak, asked during and after tracking
     assert len(keyframes) >= 3 and len(during) > 50
     for got, (a, b) in ((during, (0, 1)), (after, (0, -1))):
         want = local.match(keyframes[a], keyframes[b])
