@@ -112,57 +112,78 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
     anchor = np.asarray(anchor, np.float32)
     cur = np.asarray(cur, np.float32)
     half = int(window_px) // 2
-    r = np.arange(-half - 1, half + 2, dtype=np.float64)          # one pixel of margin for gradients
+    r = np.arange(-half - 1, half + 2, dtype=np.float64)
     gx, gy = np.meshgrid(r, r)
-    off = np.stack([gx.reshape(-1), gy.reshape(-1)], 1)           # (P,2) current-image offsets
+    ox, oy = gx.reshape(-1), gy.reshape(-1)
     S = len(r)
     J = np.asarray(J, np.float64).reshape(n, 2, 2)
     det_j = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
     invertible = np.isfinite(det_j) & (np.abs(det_j) > 1e-6)
     Jinv = np.repeat(np.eye(2)[None], n, axis=0)
     Jinv[invertible] = np.linalg.inv(J[invertible])
-    # (N,P,2) anchor positions uv_anchor + Jinv @ off, the 2x2 products written out (einsum: 4x slower)
-    src = uv_anchor[:, None, :] + (Jinv[:, None, :, 0] * off[None, :, None, 0]
-                                   + Jinv[:, None, :, 1] * off[None, :, None, 1])
-    T = _sample(anchor, src).reshape(n, S, S)
-    Tx = 0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2])
-    Ty = 0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])
-    T = T[:, 1:-1, 1:-1]
-    inner = off.reshape(S, S, 2)[1:-1, 1:-1].reshape(-1, 2)
-    Tz = T - T.mean(axis=(1, 2), keepdims=True)
-    t_std = Tz.std(axis=(1, 2))
-    Hs = np.stack([np.stack([(Tx * Tx).sum((1, 2)), (Tx * Ty).sum((1, 2))], -1),
-                   np.stack([(Tx * Ty).sum((1, 2)), (Ty * Ty).sum((1, 2))], -1)], 1)
+    ua = np.asarray(uv_anchor, np.float64).reshape(-1, 2)
+    sx = ua[:, 0:1] + (Jinv[:, 0, 0:1] * ox + Jinv[:, 0, 1:2] * oy)
+    sy = ua[:, 1:2] + (Jinv[:, 1, 0:1] * ox + Jinv[:, 1, 1:2] * oy)
+    src_ok = np.isfinite(sx).all(axis=1) & np.isfinite(sy).all(axis=1)
+    if not src_ok.all():
+        sx, sy = np.nan_to_num(sx, nan=-1e6), np.nan_to_num(sy, nan=-1e6)
+    T = _remap(anchor, sx, sy).reshape(n, S, S)
+    G = np.stack([0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2]),
+                  0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])], 1).reshape(n, 2, -1)   # (N,2,P) template gradients
+    T = T[:, 1:-1, 1:-1].reshape(n, -1)
+    P = T.shape[1]
+    ix = gx[1:-1, 1:-1].reshape(-1)
+    iy = gy[1:-1, 1:-1].reshape(-1)
+    Tz = T - T.mean(axis=1, keepdims=True)
+    tt = np.einsum("np,np->n", Tz, Tz)
+    t_std = np.sqrt(tt / P)
+    Hs = np.einsum("nkp,nlp->nkl", G, G)
     det = Hs[:, 0, 0] * Hs[:, 1, 1] - Hs[:, 0, 1] ** 2
-    ok = np.isfinite(det) & (det > 1e-6 * np.maximum(np.trace(Hs, axis1=1, axis2=2), 1e-12) ** 2) & (t_std > 1.0)
-    ok &= invertible & np.all(np.isfinite(src.reshape(n, -1)), axis=1)
+    ok = np.isfinite(det) & (det > 1e-6 * np.maximum(Hs[:, 0, 0] + Hs[:, 1, 1], 1e-12) ** 2) & (t_std > 1.0)
+    ok &= invertible & src_ok
     Hinv = np.zeros_like(Hs)
     Hinv[ok] = np.linalg.inv(Hs[ok])
+    # sum(G e) = sum(G I) - mean(I) sum(G) - gain sum(G Tz), with e = Iz - gain Tz
+    sG = G.sum(axis=2)
+    sGT = np.einsum("nkp,np->nk", G, Tz)
     p = uv_init.copy()
-    done = ~ok
     converged = np.zeros(n, bool)
+    act = np.flatnonzero(ok)
+    # the rows still iterating, their arrays compacted as rows converge or fail
+    a_G, a_H, a_sG, a_sGT, a_t = G[act], Hinv[act], sG[act], sGT[act], np.maximum(t_std[act], 1e-9)
+    pa = p[act]
     for _ in range(iterations):
-        act = np.flatnonzero(~done)
         if not act.size:
             break
-        I = _sample(cur, p[act, None, :] + inner[None]).reshape(len(act), S - 2, S - 2)
-        Iz = I - I.mean(axis=(1, 2), keepdims=True)
-        gain = Iz.std(axis=(1, 2)) / np.maximum(t_std[act], 1e-9)
-        e = Iz - gain[:, None, None] * Tz[act]
-        b = np.stack([(Tx[act] * e).sum((1, 2)), (Ty[act] * e).sum((1, 2))], -1) / np.maximum(gain, 1e-9)[:, None]
-        dp = np.einsum("nij,nj->ni", Hinv[act], b)
-        p[act] -= dp
-        fin = ~np.all(np.isfinite(p[act]), axis=1)
-        step = np.linalg.norm(dp, axis=1) < eps_px
-        converged[act[step]] = True
-        done[act[step | fin]] = True
-    I = _sample(cur, p[:, None, :] + inner[None]).reshape(n, S - 2, S - 2)
-    Iz = I - I.mean(axis=(1, 2), keepdims=True)
+        if np.isfinite(pa).all():
+            I = _remap(cur, pa[:, 0:1] + ix, pa[:, 1:2] + iy)
+        else:
+            I = _remap(cur, np.nan_to_num(pa[:, 0:1] + ix, nan=-1e6), np.nan_to_num(pa[:, 1:2] + iy, nan=-1e6))
+        m = I.mean(axis=1)
+        Iz = I - m[:, None]
+        gain = np.sqrt(np.einsum("np,np->n", Iz, Iz) / P) / a_t
+        b = np.einsum("nkp,np->nk", a_G, I) - m[:, None] * a_sG - gain[:, None] * a_sGT
+        b /= np.maximum(gain, 1e-9)[:, None]
+        dp = np.einsum("nij,nj->ni", a_H, b)
+        pa -= dp
+        step = np.einsum("ni,ni->n", dp, dp) < eps_px * eps_px
+        stop = step | ~np.isfinite(pa).all(axis=1)
+        if stop.any():
+            converged[act[step]] = True
+            p[act[stop]] = pa[stop]
+            keep = ~stop
+            act, pa = act[keep], pa[keep]
+            a_G, a_H, a_sG, a_sGT, a_t = a_G[keep], a_H[keep], a_sG[keep], a_sGT[keep], a_t[keep]
+    p[act] = pa
+    fin = np.isfinite(p).all(axis=1)
+    q = np.where(fin[:, None], p, -1e6)
+    I = _remap(cur, q[:, 0:1] + ix, q[:, 1:2] + iy)
+    Iz = I - I.mean(axis=1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ncc = (Iz * Tz).sum((1, 2)) / np.sqrt((Iz * Iz).sum((1, 2)) * (Tz * Tz).sum((1, 2)))
+        ncc = np.einsum("np,np->n", Iz, Tz) / np.sqrt(np.einsum("np,np->n", Iz, Iz) * tt)
     ok &= np.nan_to_num(ncc, nan=-1.0) >= min_ncc
     h, w = cur.shape[:2]
-    ok &= converged & np.all(np.isfinite(p), axis=1)
+    ok &= converged & fin
     ok &= (p[:, 0] >= half) & (p[:, 1] >= half) & (p[:, 0] < w - half - 1) & (p[:, 1] < h - half - 1)
     ok &= np.linalg.norm(p - uv_init, axis=1) <= max_px
     return np.where(ok[:, None], p, uv_init), ok
@@ -191,14 +212,7 @@ def photometric_normalised(grey: np.ndarray, mean: float = 128.0, std: float = 4
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def _sample(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N,P) of a float32 grey image at positions (N,P,2); NaN outside."""
-    n, m = pts.shape[:2]
-    mx = pts[..., 0].astype(np.float32).reshape(n, m)
-    my = pts[..., 1].astype(np.float32).reshape(n, m)
-    if not (np.isfinite(mx).all() and np.isfinite(my).all()):     # the common case needs no copy
-        mx = np.nan_to_num(mx, nan=-1e6)
-        my = np.nan_to_num(my, nan=-1e6)
-    out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=np.nan)
-    return out.astype(np.float64)
+def _remap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples (N,P) float64 of a float32 grey image at finite positions x, y (N,P); NaN outside."""
+    return cv2.remap(image, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan).astype(np.float64)
