@@ -14,12 +14,17 @@ again in the run's process, as they were.
 LoopClosing's feature matching is done here too, on request (`RemoteMatcher`, answered between
 frames by the front end that tracks): the networks are loaded once, in this process, and the
 run's process never imports torch (a second copy of torch and the networks was 0.8 GB).
+
+The process's OpenMP threads (torch's) sleep when idle instead of spinning (`OMP_WAIT_POLICY`
+PASSIVE, unless the environment sets it): a spinning thread takes a core from the back end's
+process, and on two cores that slowed both (4 % fewer frames/s with aliked+lightglue).
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import pickle
 import queue
 import resource
@@ -237,7 +242,14 @@ class TrackingProcess:
         self.summary: TrackingSummary | None = None
 
     def __enter__(self) -> "TrackingProcess":
-        self._proc.start()
+        # the child reads its environment when OpenMP starts (a spawned process inherits os.environ)
+        policy = os.environ.get("OMP_WAIT_POLICY")
+        os.environ["OMP_WAIT_POLICY"] = policy or "PASSIVE"
+        try:
+            self._proc.start()
+        finally:
+            if policy is None:
+                del os.environ["OMP_WAIT_POLICY"]
         return self
 
     def __exit__(self, *exc) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import subprocess
 import sys
 
@@ -80,10 +81,11 @@ def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run
     assert _without_timings(seq_metrics) == _without_timings(metrics)
 
 
-def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag):
+def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag, monkeypatch):
     """In a concurrent run LoopClosing matches through the tracking process (RemoteMatcher): the
     same matches as the front end gives here, asked while it tracks and after its last frame,
-    and no network is loaded in the run's process for it."""
+    and no network is loaded in the run's process for it. Its OpenMP threads sleep when idle
+    (OMP_WAIT_POLICY=PASSIVE in its environment only)."""
     from forestslam.datasets.sequence import open_sequence
     from forestslam.pipeline import _make_frontend
     from forestslam.tracking_process import TrackingProcess
@@ -91,7 +93,10 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag):
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
     seq = open_sequence(tiny_bag, cfg.dataset)
     local = _make_frontend(cfg)
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
     with TrackingProcess(cfg, tiny_bag, seq.calibration) as tracking:
+        child_env = Path(f"/proc/{tracking._proc.pid}/environ").read_bytes().split(b"\0")
+        assert b"OMP_WAIT_POLICY=PASSIVE" in child_env and "OMP_WAIT_POLICY" not in os.environ
         remote = tracking.matcher()
         assert remote.descriptor_kind == local.descriptor_kind == "binary"
         keyframes, during = [], None
