@@ -17,14 +17,20 @@ run's process never imports torch (a second copy of torch and the networks was 0
 
 The process's OpenMP threads (torch's) sleep when idle instead of spinning (`OMP_WAIT_POLICY`
 PASSIVE, unless the environment sets it): a spinning thread takes a core from the back end's
-process, and on two cores that slowed both (4 % fewer frames/s with aliked+lightglue).
+process, and on two cores that slowed both (4 % fewer frames/s with aliked+lightglue). Its
+memory allocator keeps what is freed (`keep_freed_memory`): ALIKED's feature maps (74 MB each
+at 480x300) were mapped from and returned to the kernel at every extraction, 60 000 page
+faults and 85 ms of kernel time an image.
 """
 
 from __future__ import annotations
 
 import logging
+import ctypes
+import ctypes.util
 import multiprocessing as mp
 import os
+import sys
 import pickle
 import queue
 import resource
@@ -194,7 +200,23 @@ def _check_parent() -> None:
         raise _Stopped
 
 
+def keep_freed_memory() -> bool:
+    """glibc's malloc in this process from now on: every block from the heap, none mapped on its
+    own (M_MMAP_MAX 0), and the heap's free top kept (M_TRIM_THRESHOLD at its maximum), so a
+    block freed and asked for again costs no page faults. False where the C library is not glibc."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+    return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
+
+
 def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, requests, replies) -> None:
+    keep_freed_memory()
     root = logging.getLogger()
     root.handlers[:] = [_ToQueue(q)]
     root.setLevel(log_level)

@@ -118,6 +118,32 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag, monkeypa
         np.testing.assert_array_equal(got.confidence, want.confidence)
 
 
+def test_the_tracking_process_keeps_freed_memory_for_the_next_block():
+    """keep_freed_memory (called first in the tracking process): a 64 MB block freed and asked for
+    again comes back without page faults; with glibc's defaults every such block is mapped afresh."""
+    script = (
+        "import ctypes, resource, sys\n"
+        "libc = ctypes.CDLL('libc.so.6')\n"
+        "libc.malloc.restype = ctypes.c_void_p\n"
+        "libc.free.argtypes = [ctypes.c_void_p]\n"
+        "libc.memset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]\n"
+        "if sys.argv[1] == 'keep':\n"
+        "    from forestslam.tracking_process import keep_freed_memory\n"
+        "    assert keep_freed_memory()\n"
+        "def faults(n=64 * 2**20):\n"
+        "    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    p = libc.malloc(n); libc.memset(p, 1, n); libc.free(p)\n"
+        "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0\n"
+        "print(faults(), faults(), faults())\n")
+    pages = 64 * 2**20 // os.sysconf("SC_PAGE_SIZE")
+    default, keep = (list(map(int, subprocess.run([sys.executable, "-c", script, mode], capture_output=True, text=True,
+                                                  check=True).stdout.split())) for mode in ("default", "keep"))
+    thp = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+    if not (thp.is_file() and "[always]" in thp.read_text()):     # else a block faults in 2 MB pages
+        assert min(default) > pages // 2 and keep[0] > pages // 2    # each block mapped and faulted in again
+    assert max(keep[1:]) < 100
+
+
 def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
     """A run killed outright (SIGKILL: no chance to say so) leaves no tracking process behind: it
     notices its parent is gone while it waits to hand over a frame."""
