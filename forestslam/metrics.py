@@ -36,10 +36,17 @@ class RunTimings:
     # map fusion): what a user without ground truth waits for; the rest is evaluation and outputs
     slam_s: float | None = None
     slam_fps: float | None = None
+    # the same span as a peer's frames/s (ORB-SLAM3's tracking loop): from the first frame read, the
+    # networks loaded (startup_s after the run's start), to the last frame through every stage, with
+    # local mapping and loop closing running; the final optimisation and map fusion follow it
+    startup_s: float | None = None
+    tracking_s: float | None = None
+    tracking_fps: float | None = None
 
     @classmethod
     def from_samples(cls, samples: dict[str, list[float]], n_frames: int, total_s: float,
-                     slam_s: float | None = None) -> "RunTimings":
+                     slam_s: float | None = None, startup_s: float | None = None,
+                     tracking_s: float | None = None) -> "RunTimings":
         """The summaries of every step's samples (ms); the first and last 100 keyframes' local BA
         (halves of shorter runs)."""
         first_last = None
@@ -48,7 +55,8 @@ class RunTimings:
             n = min(100, max(1, len(ba_ms) // 2))
             first_last = LocalBAFirstLast(n, float(np.median(ba_ms[:n])), float(np.median(ba_ms[-n:])))
         return cls({k: summary(v) for k, v in samples.items()}, total_s, n_frames / max(total_s, 1e-9), first_last,
-                   slam_s, None if slam_s is None else n_frames / max(slam_s, 1e-9))
+                   slam_s, None if slam_s is None else n_frames / max(slam_s, 1e-9), startup_s, tracking_s,
+                   None if tracking_s is None else n_frames / max(tracking_s, 1e-9))
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self.steps)
@@ -59,6 +67,10 @@ class RunTimings:
         if self.slam_s is not None:
             out["slam_s"] = self.slam_s
             out["slam_fps"] = self.slam_fps
+        if self.tracking_s is not None:
+            out["startup_s"] = self.startup_s
+            out["tracking_s"] = self.tracking_s
+            out["tracking_fps"] = self.tracking_fps
         return out
 
 

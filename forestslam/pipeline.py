@@ -87,6 +87,12 @@ class RunState:
     timings: dict[str, list[float]] = field(default_factory=dict)
     loops: list[dict[str, Any]] = field(default_factory=list)
     tracking_rss_mb: float = 0.0            # memory of both processes while tracking (concurrent runs)
+    # time.monotonic() when Tracking had read its first frame, and when the last frame had been
+    # through every stage (LocalMapping, LoopClosing, MapFusion's insertion): the tracking span
+    first_read_at: float | None = None
+    last_done_at: float | None = None
+    startup_s: float | None = None           # from the run's start to the first frame read (networks loaded)
+    tracking_s: float | None = None          # the tracking span (None in a replay)
 
     def time(self, key: str, ms: float) -> None:
         self.timings.setdefault(key, []).append(ms)
@@ -457,6 +463,8 @@ def _track_sequence(seq, st: Stages, state: RunState, frames, progress: bool, re
     Rerun recording; keyframes into the record)."""
     bar = tqdm(total=len(seq), desc="forest-slam", unit="frame", disable=not progress, dynamic_ncols=True)
     for t in frames:
+        if state.first_read_at is None:
+            state.first_read_at = t.read_at
         state.time("rectify_ms", t.rectify_ms)
         res: FrameResult | None = t.result
         if res is None:  # skipped by odometry.frame_interval (the original system's fixed interval)
@@ -482,6 +490,7 @@ def _track_sequence(seq, st: Stages, state: RunState, frames, progress: bool, re
         res.disparity = None
         bar.update(1)
         bar.set_postfix(kf=len(state.kf_stamps), loops=len(state.loops), status=res.status, refresh=False)
+    state.last_done_at = time.monotonic()
     bar.close()
 
 
@@ -657,6 +666,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
          tracking=None) -> dict[str, Any]:
     """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here)."""
     t_start = time.perf_counter()
+    t_start_mono = time.monotonic()
     calib = seq.calibration
     camera = calib.rectified_camera
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
@@ -699,6 +709,9 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
         if writer is not None:
             writer.abort()
         raise
+    if state.first_read_at is not None and state.last_done_at is not None:
+        state.startup_s = state.first_read_at - t_start_mono
+        state.tracking_s = state.last_done_at - state.first_read_at
     return _finish(cfg, st, state, inputs, out, t_start, recorder)
 
 
@@ -770,7 +783,7 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
     if st.map_skipped:
         metrics.map = {"skipped": st.map_skipped}
     metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start,
-                                              slam_s)
+                                              slam_s, state.startup_s, state.tracking_s)
     metrics.peak_rss_mb = _peak_rss_mb(state)
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)

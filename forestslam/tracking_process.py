@@ -55,6 +55,7 @@ class Tracked:
     track_ms: float
     frame: Any = None
     map_view: Any = None     # frontend.types.MapView when MapFusion makes a cloud of this frame too
+    read_at: float = 0.0     # time.monotonic() when the frame had been read (one clock for both processes)
 
 
 @dataclass
@@ -104,12 +105,13 @@ def track_frames(cfg, seq, tracker) -> Iterator[Tracked]:
     calib = seq.calibration
     views = MapViewPicker(map_view_interval(cfg))
     for frame in seq:
+        read_at = time.monotonic()
         t0 = time.perf_counter()
         frame = calib.rectify(apply_degradation(frame, cfg.degradation))
         t1 = time.perf_counter()
         res = tracker.track(frame)
         t2 = time.perf_counter()
-        yield Tracked(res, (t1 - t0) * 1e3, (t2 - t1) * 1e3, frame, views.pick(res, frame))
+        yield Tracked(res, (t1 - t0) * 1e3, (t2 - t1) * 1e3, frame, views.pick(res, frame), read_at)
 
 
 class _ToQueue(logging.Handler):

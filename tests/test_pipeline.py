@@ -55,6 +55,9 @@ def test_run_writes_every_output(run):
     assert (out / "trajectory_odometry.tum").read_text().startswith("# frame: left_camera")
     t = metrics["timings"]       # the SLAM result (to the fused map) comes before evaluation and outputs
     assert 0 < t["slam_s"] < t["total_s"] and t["slam_fps"] > t["fps"] and t["map_fusion_ms"]["n"] == 1
+    # the tracking span (a peer's frames/s) lies inside the SLAM span: after the startup, before the fusion
+    assert t["startup_s"] > 0 and t["startup_s"] + t["tracking_s"] + t["map_fusion_ms"]["median"] / 1e3 < t["slam_s"]
+    assert t["tracking_fps"] == pytest.approx(metrics["frames"] / t["tracking_s"]) and t["tracking_fps"] > t["slam_fps"]
     assert 100 < metrics["peak_rss_slam_mb"] <= metrics["peak_rss_mb"]     # memory to the SLAM result, and in all
 
 

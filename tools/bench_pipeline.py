@@ -3,8 +3,10 @@
 `forest-slam run` (loop closing and mapping on) on a rendered forest sequence, then frames/s,
 the real-time factor (frames/s over the camera rate), per-stage milliseconds (median / p95),
 peak memory and the ATE of every trajectory. SLAM frames/s (and the real-time factor) count
-from the first frame to the fused map: tracking, local BA, loop closing, the final optimisation
-and map fusion; whole-run frames/s also count what follows (evaluation against the ground truth,
+from the run's start to the fused map: the startup (the tracking process's imports, networks
+and sequence; startup s), tracking with local BA, loop closing and map insertion beside it
+(tracking frames/s: from the first frame read to the last frame through every stage), the final
+optimisation and map fusion; whole-run frames/s also count what follows (evaluation against the ground truth,
 the map's comparison with the scan, plots, the report); wall s is the command's whole wall-clock
 time (Python's imports and the networks' loading included). The BA-only trajectory is computed only
 with --set eval.compare_ba=true (it runs a second back end).
@@ -20,9 +22,11 @@ loop per (condition, seed): sharp, exposure (--exposure-jitter 0.2), sway (--swa
 a second table gives each condition's mean ATE over the seeds. Each run is its own
 process (peak RSS is that process's), writing into --out/<sequence>-<features>-<scale>.
 Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone. --peers adds a row
-of ORB-SLAM3 stereo (`forest-slam peer orbslam3`, pyorbslam3: `make peers`) on each sequence: its
-frames/s over its tracking loop (local mapping and loop closing in its own threads), its online
-trajectory in the odometry column and its final one in the SLAM column.
+of ORB-SLAM3 stereo (`forest-slam peer orbslam3`, pyorbslam3: `make peers`) on each sequence,
+measured over the same spans: its tracking frames/s over its tracking loop (local mapping and
+loop closing in its own threads), its startup the sequence's opening and the vocabulary's
+loading, its SLAM frames/s to its shutdown (its threads finished); its online trajectory in the
+odometry column and its final one in the SLAM column.
 """
 
 from __future__ import annotations
@@ -120,7 +124,9 @@ def run_peer(bag: Path, out: Path) -> dict:
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     info = json.loads((out / peer.INFO_FILE).read_text())
-    r = {"features": "orbslam3", "frames": info["frames"], "slam_fps": info["fps"], "fps": info["frames"] / wall,
+    slam_s = info["startup_s"] + info["wall_s"] + info["shutdown_s"]      # to its final result, as ours
+    r = {"features": "orbslam3", "frames": info["frames"], "slam_fps": info["frames"] / slam_s,
+         "tracking_fps": info["fps"], "startup_s": info["startup_s"], "fps": info["frames"] / wall,
          "wall_s": wall, "track": (info["track_ms_median"], None)}
     gt = Trajectory.read_tum(out / peer.GT_FILE) if (out / peer.GT_FILE).is_file() else None
     for key, name in (("ate_odometry_m", peer.ONLINE_FILE), ("ate_slam_m", peer.TRAJECTORY_FILE)):
@@ -133,7 +139,7 @@ def row(name: str, features: str, m: dict, wall: float, fps_camera: float) -> di
     t = m.get("timings", {})
     r = {"sequence": name, "features": features, "frames": m.get("frames"), "keyframes": m.get("keyframes"),
          "slam_fps": t.get("slam_fps"), "rt_factor": (t.get("slam_fps") or 0.0) / fps_camera,
-         "fps": t.get("fps"), "wall_s": wall,
+         "tracking_fps": t.get("tracking_fps"), "startup_s": t.get("startup_s"), "fps": t.get("fps"), "wall_s": wall,
          "peak_rss_mb": m.get("peak_rss_mb")}
     for key, label in STAGES:
         s = t.get(key) or {}
@@ -154,15 +160,17 @@ def fmt(v, nd=1) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "slam_fps", "rt_factor", "fps"] + \
+    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "slam_fps", "rt_factor", "tracking_fps",
+            "startup_s", "fps"] + \
         [s for _, s in STAGES] + \
         ["wall_s", "peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
     head = ["sequence", "condition", "seed", "features", "frames", "kf", "SLAM frames/s", "x real time",
-            "whole run frames/s"] + \
+            "tracking frames/s", "startup s", "whole run frames/s"] + \
         [f"{s} ms (med/p95)" for _, s in STAGES] + ["wall s", "peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
     from forestslam.reporting.tables import markdown_table
 
-    nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "slam_fps", "rt_factor") else 0) for c in cols}
+    nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "slam_fps", "rt_factor", "tracking_fps") else
+                                             (1 if c == "startup_s" else 0)) for c in cols}
     return markdown_table(head, [[fmt(r.get(c), nd[c]) for c in cols] for r in rows])
 
 
@@ -200,13 +208,15 @@ def main() -> int:
             m, wall = run_one(bag, out, features, args.set)
             rows.append({**row(name, features, m, wall, fps_camera), "condition": condition, "seed": seed})
             print(f"{name} {features}: {fmt(rows[-1]['slam_fps'], 2)} frames/s to the map "
-                  f"({rows[-1]['fps']:.2f} for the whole run), ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
+                  f"({fmt(rows[-1]['tracking_fps'], 2)} while tracking, {rows[-1]['fps']:.2f} for the whole run), "
+                  f"ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
                   file=sys.stderr)
         if args.peers:
             r = run_peer(bag, args.out / f"{name}-orbslam3")
             rows.append({**r, "sequence": name, "rt_factor": r["slam_fps"] / fps_camera, "condition": condition,
                          "seed": seed})
-            print(f"{name} orbslam3: {rows[-1]['slam_fps']:.2f} frames/s, ATE final {fmt(r.get('ate_slam_m'), 4)} m",
+            print(f"{name} orbslam3: {rows[-1]['slam_fps']:.2f} frames/s to its final result "
+                  f"({r['tracking_fps']:.2f} while tracking), ATE final {fmt(r.get('ate_slam_m'), 4)} m",
                   file=sys.stderr)
     print(table(rows))
     if args.conditions:

@@ -165,6 +165,8 @@ class PeerResult:
     states: dict[str, int]
     wall_s: float                  # rectification + tracking of every frame (local mapping runs beside it)
     track_ms_median: float | None  # one track_stereo call
+    startup_s: float | None = None   # opening the sequence, loading the vocabulary and settings
+    shutdown_s: float | None = None  # after the last frame, until local mapping and loop closing end
 
     @property
     def fps(self) -> float:
@@ -215,6 +217,7 @@ def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settin
     from frontend.degrade import apply_degradation
 
     degrade = None if degradation is None else DegradationConfig.model_validate(degradation)
+    t_open = time.perf_counter()
     seq = open_sequence_for_peer(Path(bag), dataset, calibration)
     states: dict[str, int] = {}
     stamps, poses, track_ms = [], [], []
@@ -233,13 +236,16 @@ def _child(bag: str, dataset: dict, calibration: dict | None, vocab: str, settin
                 poses.append(np.asarray(res.pose_wc, float))
     finally:
         wall = time.perf_counter() - t0
+        t_end = time.perf_counter()
         if not slam.is_shutdown():
-            slam.shutdown()
+            slam.shutdown()                   # waits for local mapping and loop closing to finish
+        shutdown = time.perf_counter() - t_end
     slam.save_trajectory_tum(tum)
     if poses:
         Trajectory(np.array(stamps), np.stack(poses)).write_tum(online)
     queue.put({"frames": len(track_ms), "states": states, "wall_s": wall,
-               "track_ms_median": float(np.median(track_ms)) if track_ms else None})
+               "track_ms_median": float(np.median(track_ms)) if track_ms else None,
+               "startup_s": t0 - t_open, "shutdown_s": shutdown})
 
 
 def _in_our_world(raw: Path, T_rect_left: np.ndarray, comment: str, dst: Path) -> None:
@@ -311,8 +317,9 @@ def run_orbslam3(bag: str | os.PathLike, out: str | os.PathLike, *, dataset: dic
         gt_path = out / GT_FILE
         seq.ground_truth.write_tum(gt_path)
     res = PeerResult(out / TRAJECTORY_FILE, online, gt_path, vocab_note, int(info["frames"]), dict(info["states"]),
-                     float(info["wall_s"]), info["track_ms_median"])
+                     float(info["wall_s"]), info["track_ms_median"], info["startup_s"], info["shutdown_s"])
     write_text_atomic(out / INFO_FILE, json.dumps({"frames": res.frames, "states": res.states, "wall_s": res.wall_s,
                                                    "fps": res.fps, "track_ms_median": res.track_ms_median,
+                                                   "startup_s": res.startup_s, "shutdown_s": res.shutdown_s,
                                                    "vocabulary": res.vocabulary}, indent=2) + "\n")
     return res
