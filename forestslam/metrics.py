@@ -32,13 +32,13 @@ class RunTimings:
     total_s: float
     fps: float                                # tracked frames per second of the whole run
     local_ba_first_last: LocalBAFirstLast | None = None
-    # from the first frame to the fused map (tracking, local BA, loops, the final optimisation,
-    # map fusion): what a user without ground truth waits for; the rest is evaluation and outputs
+    # from the run's start to the fused map (the startup, tracking, local BA, loops, the final
+    # optimisation, map fusion): what a user without ground truth waits for; the rest is evaluation
     slam_s: float | None = None
     slam_fps: float | None = None
-    # the same span as a peer's frames/s (ORB-SLAM3's tracking loop): from the first frame read, the
-    # networks loaded (startup_s after the run's start), to the last frame through every stage, with
-    # local mapping and loop closing running; the final optimisation and map fusion follow it
+    # the same span as a peer's frames/s (ORB-SLAM3's tracking loop): from the first frame read
+    # (startup_s after the run's start; a concurrent run's tracking process loads its networks in
+    # it) to the last frame through every stage, local mapping and loop closing running beside it
     startup_s: float | None = None
     tracking_s: float | None = None
     tracking_fps: float | None = None

@@ -91,7 +91,7 @@ class RunState:
     # through every stage (LocalMapping, LoopClosing, MapFusion's insertion): the tracking span
     first_read_at: float | None = None
     last_done_at: float | None = None
-    startup_s: float | None = None           # from the run's start to the first frame read (networks loaded)
+    startup_s: float | None = None           # from the run's start to the first frame read
     tracking_s: float | None = None          # the tracking span (None in a replay)
 
     def time(self, key: str, ms: float) -> None:

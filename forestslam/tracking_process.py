@@ -25,15 +25,15 @@ faults and 85 ms of kernel time an image.
 
 from __future__ import annotations
 
-import logging
 import ctypes
 import ctypes.util
+import logging
 import multiprocessing as mp
 import os
-import sys
 import pickle
 import queue
 import resource
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field
