@@ -112,9 +112,9 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
     anchor = np.asarray(anchor, np.float32)
     cur = np.asarray(cur, np.float32)
     half = int(window_px) // 2
-    r = np.arange(-half - 1, half + 2, dtype=np.float64)
+    r = np.arange(-half - 1, half + 2, dtype=np.float64)          # one pixel of margin for gradients
     gx, gy = np.meshgrid(r, r)
-    ox, oy = gx.reshape(-1), gy.reshape(-1)
+    ox, oy = gx.reshape(-1), gy.reshape(-1)                       # (S*S,) current-image offsets
     S = len(r)
     J = np.asarray(J, np.float64).reshape(n, 2, 2)
     det_j = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]

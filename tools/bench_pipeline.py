@@ -6,10 +6,10 @@ peak memory and the ATE of every trajectory. SLAM frames/s (and the real-time fa
 from the run's start to the fused map: the startup (the tracking process's imports, networks
 and sequence; startup s), tracking with local BA, loop closing and map insertion beside it
 (tracking frames/s: from the first frame read to the last frame through every stage), the final
-optimisation and map fusion; whole-run frames/s also count what follows (evaluation against the ground truth,
-the map's comparison with the scan, plots, the report); wall s is the command's whole wall-clock
-time (Python's imports and the networks' loading included). The BA-only trajectory is computed only
-with --set eval.compare_ba=true (it runs a second back end).
+optimisation and map fusion; whole-run frames/s also count what follows (evaluation against the
+ground truth, the map's comparison with the scan, plots, the report); wall s is the command's
+whole wall-clock time (Python's imports and the networks' loading included). The BA-only
+trajectory is computed only with --set eval.compare_ba=true (it runs a second back end).
 
     .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
     .venv/bin/python tools/bench_pipeline.py --features orb+bf aliked+lightglue --scales 0.5 1.0
@@ -169,8 +169,8 @@ def table(rows: list[dict]) -> str:
         [f"{s} ms (med/p95)" for _, s in STAGES] + ["wall s", "peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
     from forestslam.reporting.tables import markdown_table
 
-    nd = {c: 4 if c.startswith("ate_") else (2 if c in ("fps", "slam_fps", "rt_factor", "tracking_fps") else
-                                             (1 if c == "startup_s" else 0)) for c in cols}
+    two = ("fps", "slam_fps", "rt_factor", "tracking_fps")
+    nd = {c: 4 if c.startswith("ate_") else (2 if c in two else (1 if c == "startup_s" else 0)) for c in cols}
     return markdown_table(head, [[fmt(r.get(c), nd[c]) for c in cols] for r in rows])
 
 
