@@ -98,8 +98,7 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag, monkeypa
     local = _make_frontend(cfg)
     monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
     with TrackingProcess(cfg, tiny_bag, seq.calibration) as tracking:
-        child_env = Path(f"/proc/{tracking._proc.pid}/environ").read_bytes().split(b"\0")
-        assert b"OMP_WAIT_POLICY=PASSIVE" in child_env and "OMP_WAIT_POLICY" not in os.environ
+        assert "OMP_WAIT_POLICY" not in os.environ
         remote = tracking.matcher()
         assert remote.descriptor_kind == local.descriptor_kind == "binary"
         keyframes, during = [], None
@@ -110,6 +109,9 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag, monkeypa
                 during = remote.match(keyframes[0], keyframes[1])
                 rss_during = remote.peak_rss_mb()
         after = remote.match(keyframes[0], keyframes[-1])
+        # read while the child runs Python for certain (just after its start it may not have exec'd yet)
+        child_env = Path(f"/proc/{tracking._proc.pid}/environ").read_bytes().split(b"\0")
+        assert b"OMP_WAIT_POLICY=PASSIVE" in child_env
         assert tracking.matcher() is remote
         assert tracking.summary is not None
         assert remote.peak_rss_mb() >= rss_during > 100          # a peak, asked during and after tracking
