@@ -87,12 +87,17 @@ class RunState:
     timings: dict[str, list[float]] = field(default_factory=dict)
     loops: list[dict[str, Any]] = field(default_factory=list)
     tracking_rss_mb: float = 0.0            # memory of both processes while tracking (concurrent runs)
-    # time.monotonic() when Tracking had read its first frame, and when the last frame had been
-    # through every stage (LocalMapping, LoopClosing, MapFusion's insertion): the tracking span
+    # time.monotonic() at the run's start, when Tracking had read its first frame, and when the last
+    # frame had been through every stage (LocalMapping, LoopClosing, MapFusion's insertion); None in a replay
+    started_at: float | None = None
     first_read_at: float | None = None
     last_done_at: float | None = None
-    startup_s: float | None = None           # from the run's start to the first frame read
-    tracking_s: float | None = None          # the tracking span (None in a replay)
+
+    def startup_and_tracking_s(self) -> tuple[float | None, float | None]:
+        """(the run's start to the first frame read, the tracking span), or Nones without Tracking."""
+        if self.started_at is None or self.first_read_at is None or self.last_done_at is None:
+            return None, None
+        return self.first_read_at - self.started_at, self.last_done_at - self.first_read_at
 
     def time(self, key: str, ms: float) -> None:
         self.timings.setdefault(key, []).append(ms)
@@ -666,7 +671,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
          tracking=None) -> dict[str, Any]:
     """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here)."""
     t_start = time.perf_counter()
-    t_start_mono = time.monotonic()
+    started_at = time.monotonic()
     calib = seq.calibration
     camera = calib.rectified_camera
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,
@@ -678,7 +683,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
         from forestslam.reporting.rerun import RerunRecorder
 
         recorder = RerunRecorder(rerun, camera)
-    state = RunState()
+    state = RunState(started_at=started_at)
     writer = None if record is None else RecordWriter(record, cfg.loop.store_float16)
     try:
         if tracking is not None:
@@ -709,9 +714,6 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
         if writer is not None:
             writer.abort()
         raise
-    if state.first_read_at is not None and state.last_done_at is not None:
-        state.startup_s = state.first_read_at - t_start_mono
-        state.tracking_s = state.last_done_at - state.first_read_at
     return _finish(cfg, st, state, inputs, out, t_start, recorder)
 
 
@@ -783,7 +785,7 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
     if st.map_skipped:
         metrics.map = {"skipped": st.map_skipped}
     metrics.timings = RunTimings.from_samples(state.timings, len(state.frames), time.perf_counter() - t_start,
-                                              slam_s, state.startup_s, state.tracking_s)
+                                              slam_s, *state.startup_and_tracking_s())
     metrics.peak_rss_mb = _peak_rss_mb(state)
     if st.local_mapping is not None and st.local_mapping.stats:
         outputs.write_local_ba(out, st.local_mapping.stats)
