@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from forestslam.datasets.trajectory import Trajectory, TrajectoryError
-from frontend.geometry import make_T, pose_error
+from frontend.geometry import interpolate_pose, make_T, pose_error
 from scipy.spatial.transform import Rotation
 
 
@@ -37,6 +37,21 @@ def test_interpolation_halfway_and_outside():
     expected = make_T(Rotation.from_euler("z", 1.5, degrees=True).as_matrix(), [0.05, 0.01, 0.0])
     d, a = pose_error(it.poses[0], expected)
     assert d < 1e-9 and a < 1e-6
+
+
+def test_interpolation_is_each_neighbour_pairs_slerp_and_skips_gaps():
+    t = _traj()
+    t.stamps[12:] += 1.0                      # a 1.1 s gap between poses 11 and 12
+    s = np.array([100.05, 100.0, 101.05, 101.6, 102.25, 102.9, 104.0])
+    it, covered = t.interpolate(s, max_gap_s=0.5)
+    assert covered.tolist() == [True, True, True, False, True, True, False]
+    np.testing.assert_array_equal(it.stamps, s[covered])
+    for q, T in zip(it.stamps, it.poses):
+        k = min(max(int(np.searchsorted(t.stamps, q, side="right")), 1), len(t) - 1)
+        a = (q - t.stamps[k - 1]) / (t.stamps[k] - t.stamps[k - 1])
+        np.testing.assert_allclose(T, interpolate_pose(t.poses[k - 1], t.poses[k], a), atol=1e-12)
+    _, covered = t.interpolate(s)             # no gap limit: everything inside the span
+    assert covered.tolist() == [True, True, True, True, True, True, False]
 
 
 def test_bad_tum_line_names_file_and_line(tmp_path):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from frontend.geometry import T_from_tum_row, T_to_tum_row, interpolate_pose
+from frontend.geometry import T_from_tum_row, T_to_tum_row, interpolate_poses
 from frontend.io import write_text_atomic
 
 
@@ -79,24 +79,17 @@ class Trajectory:
         return Trajectory(self.stamps.copy(), P, frame or self.frame, list(self.comment))
 
     def interpolate(self, stamps: np.ndarray, max_gap_s: float | None = None) -> tuple["Trajectory", np.ndarray]:
-        """Poses at `stamps` by linear + SLERP interpolation; returns (trajectory, mask of stamps covered)."""
-        stamps = np.asarray(stamps, dtype=float)
-        ok = (stamps >= self.stamps[0]) & (stamps <= self.stamps[-1])
-        out_t, out_P = [], []
-        for t, good in zip(stamps, ok):
-            if not good:
-                continue
-            k = int(np.searchsorted(self.stamps, t, side="right"))
-            k = min(max(k, 1), len(self) - 1)
-            t0, t1 = self.stamps[k - 1], self.stamps[k]
-            if max_gap_s is not None and t1 - t0 > max_gap_s:
-                continue
-            a = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
-            out_t.append(t)
-            out_P.append(interpolate_pose(self.poses[k - 1], self.poses[k], float(np.clip(a, 0, 1))))
-        covered = np.isin(stamps, np.asarray(out_t))
-        P = np.stack(out_P) if out_P else np.zeros((0, 4, 4))
-        return Trajectory(np.asarray(out_t), P, self.frame, list(self.comment)), covered
+        """Poses at `stamps` by linear + SLERP interpolation (`frontend.geometry.interpolate_poses`);
+        returns (trajectory, mask of stamps covered: inside the span, and between two poses at most
+        `max_gap_s` apart)."""
+        stamps = np.asarray(stamps, dtype=float).reshape(-1)
+        if len(self) == 0:
+            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)), self.frame, list(self.comment)), np.zeros(len(stamps), bool)
+        P, covered = interpolate_poses(self.stamps, self.poses, stamps)
+        if max_gap_s is not None and len(self) > 1:
+            k = np.clip(np.searchsorted(self.stamps, stamps, side="right"), 1, len(self) - 1)
+            covered &= self.stamps[k] - self.stamps[k - 1] <= max_gap_s
+        return Trajectory(stamps[covered], P[covered], self.frame, list(self.comment)), covered
 
     # --- TUM ------------------------------------------------------------------------------
     def to_tum_text(self) -> str:
