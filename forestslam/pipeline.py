@@ -156,22 +156,23 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
     out = Path(out)
     # bad input (sequence, calibration, weights) fails here, before anything in `out` is touched
     calib = find_calibration(cfg, bag, Path(calibration_file) if calibration_file else None)
-    seq = open_sequence(bag, cfg.dataset, calibration=calib)
-    if seq.calibration is None:
-        raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
-                        f"or put {bag.stem}.calib.yaml beside the bag")
-    if record is not None:
-        _check_record_path(Path(record), overwrite)
-    lidar_request(cfg, seq)     # a LiDAR map asked for without its topic or extrinsic fails here
     with contextlib.ExitStack() as stack:
         tracking = None
         # Tracking in a process of its own (forestslam.tracking_process), except where it would gain
         # nothing (monocular: no later stage to overlap) or must show the images (the Rerun recording);
-        # started first, so that its imports and networks load while this process loads its own
+        # started first, so that its imports and networks load while this process checks the input
+        # and loads its own (it is stopped at once when the input is refused)
         if cfg.concurrent and cfg.mode == "stereo" and rerun is None:
             from forestslam.tracking_process import TrackingProcess
 
-            tracking = stack.enter_context(TrackingProcess(cfg, bag, seq.calibration))
+            tracking = stack.enter_context(TrackingProcess(cfg, bag, calib))
+        seq = open_sequence(bag, cfg.dataset, calibration=calib)
+        if seq.calibration is None:
+            raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
+                            f"or put {bag.stem}.calib.yaml beside the bag")
+        if record is not None:
+            _check_record_path(Path(record), overwrite)
+        lidar_request(cfg, seq)     # a LiDAR map asked for without its topic or extrinsic fails here
         # LoopClosing's matcher: the tracking process's front end when there is one (this process then
         # loads no network), else the front end here, which tracks too
         fe = _make_frontend(cfg) if tracking is None else tracking.matcher()

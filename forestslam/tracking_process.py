@@ -276,10 +276,11 @@ class TrackingProcess:
                 del os.environ["OMP_WAIT_POLICY"]
         return self
 
-    def __exit__(self, *exc) -> None:
-        if self._proc.is_alive():
+    def __exit__(self, exc_type, *exc) -> None:
+        if self._proc.is_alive() and exc_type is None:
             self._requests.put(None)        # the matcher's server ends, then the process
             self._proc.join(timeout=10)
+        # after an error (refused input, an interrupt) it is not waited for: it may still be loading
         if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=10)
