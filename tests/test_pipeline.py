@@ -337,6 +337,22 @@ def test_bad_input_fails_before_touching_the_output_folder(tiny_bag, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "metrics.json"]
 
 
+def test_refused_input_stops_the_tracking_process_started_before_the_check(tiny_bag, tmp_path):
+    import multiprocessing as mp
+
+    from forestslam.errors import UserError
+
+    broken = tmp_path / "broken.bag"
+    broken.write_bytes(tiny_bag.read_bytes()[:5000])
+    (tmp_path / "broken.calib.yaml").write_text(tiny_bag.with_suffix(".calib.yaml").read_text())
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf"])
+    assert cfg.concurrent
+    with pytest.raises(UserError, match="broken.bag"):
+        run_sequence(cfg, broken, tmp_path / "out", progress=False)
+    assert not [p for p in mp.active_children() if p.name == "forest-slam-tracking"]
+    assert not (tmp_path / "out").exists()
+
+
 def test_cli_names_missing_bag_and_bad_override(tmp_path):
     r = subprocess.run([sys.executable, "-m", "forestslam.cli", "run", "--bag", str(tmp_path / "nope.bag"),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)
