@@ -36,7 +36,7 @@ class BackendConfig(BaseModel):
     odometry_factors: Literal["off", "blurred", "guard", "all"] = "blurred"
     odometry_information_scale: float = Field(0.25, gt=0)     # pose_information is about twice too confident
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
-    # LM stops below this relative error decrease; 1e-3 halves the cost but costs BA accuracy on loop2000
+    # LM stops below this relative error decrease; 1e-3 saves a third of local BA, blur cells' SLAM ATE +2 % (docs)
     local_ba_relative_tol: float = Field(1e-5, gt=0)
     # re-run LM after outlier removal only if a removed error exceeded this (px, not sigmas); 0 = always
     reoptimize_error_px: float = Field(7.0, ge=0)
@@ -60,3 +60,5 @@ class BackendConfig(BaseModel):
     # full BA over all keyframes and landmarks after the pose graph: seconds per run, narrower chord scatter
     final_ba: bool = True
     final_ba_iterations: int = Field(20, ge=1)
+    # LM stops below this relative error decrease: 5-16 iterations, SLAM ATE the same to 1e-5 m (docs)
+    final_ba_relative_tol: float = Field(1e-5, gt=0)

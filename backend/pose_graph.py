@@ -66,7 +66,8 @@ def full_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], gauge_k
     variable = [k for k in poses if k != gauge_kf]
     extra = [lp.factor(models) for lp in loops]
     prob = build_ba_problem(tracks, poses, models, variable, [gauge_kf], landmarks, betweens, extra_factors=extra)
-    result, e0, e1, iters = run_lm(prob.graph, prob.values, models.cfg.final_ba_iterations)
+    result, e0, e1, iters = run_lm(prob.graph, prob.values, models.cfg.final_ba_iterations,
+                                  models.cfg.final_ba_relative_tol)
     log.info("final BA: %d keyframes, %d landmarks, %d observations: error %.4g -> %.4g (%d iterations)",
              len(poses), len(landmarks), len(prob.obs), e0, e1, iters)
     new_poses = dict(poses)
