@@ -94,21 +94,11 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
 
 
-def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
-    """Linear translation + SLERP rotation between two poses, alpha in [0, 1]."""
-    from scipy.spatial.transform import Slerp
-
-    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
-    R = Slerp([0.0, 1.0], rots)([alpha]).as_matrix()[0]
-    t = (1.0 - alpha) * T0[:3, 3] + alpha * T1[:3, 3]
-    return make_T(R, t)
-
-
 def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Poses T_w_x (M,4,4) at times `t` (M,) from a trajectory (`stamps` (N,) increasing, `poses`
-    (N,4,4)), linear in translation and SLERP in rotation between the two neighbouring poses, as
-    `interpolate_pose`, for many times at once. Returns (poses, (M,) bool mask of the times inside
-    [stamps[0], stamps[-1]]); poses outside are the nearest end pose."""
+    (N,4,4)), linear in translation and SLERP in rotation between the two neighbouring poses, for
+    all times at once. Returns (poses, (M,) bool mask of the times inside [stamps[0], stamps[-1]]);
+    poses outside are the nearest end pose."""
     stamps = np.asarray(stamps, dtype=float).reshape(-1)
     poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
     t = np.asarray(t, dtype=float).reshape(-1)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from forestslam.datasets.trajectory import Trajectory, TrajectoryError
-from frontend.geometry import interpolate_pose, make_T, pose_error
-from scipy.spatial.transform import Rotation
+from frontend.geometry import make_T, pose_error
+from scipy.spatial.transform import Rotation, Slerp
 
 
 def _traj(n=20):
@@ -49,7 +49,9 @@ def test_interpolation_is_each_neighbour_pairs_slerp_and_skips_gaps():
     for q, T in zip(it.stamps, it.poses):
         k = min(max(int(np.searchsorted(t.stamps, q, side="right")), 1), len(t) - 1)
         a = (q - t.stamps[k - 1]) / (t.stamps[k] - t.stamps[k - 1])
-        np.testing.assert_allclose(T, interpolate_pose(t.poses[k - 1], t.poses[k], a), atol=1e-12)
+        R = Slerp([0.0, 1.0], Rotation.from_matrix(t.poses[k - 1:k + 1, :3, :3]))([a]).as_matrix()[0]
+        np.testing.assert_allclose(T[:3, :3], R, atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], (1 - a) * t.poses[k - 1, :3, 3] + a * t.poses[k, :3, 3], atol=1e-12)
     _, covered = t.interpolate(s)             # no gap limit: everything inside the span
     assert covered.tolist() == [True, True, True, True, True, True, False]
 
