@@ -83,8 +83,6 @@ class Trajectory:
         returns (trajectory, mask of stamps covered: inside the span, and between two poses at most
         `max_gap_s` apart)."""
         stamps = np.asarray(stamps, dtype=float).reshape(-1)
-        if len(self) == 0:
-            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)), self.frame, list(self.comment)), np.zeros(len(stamps), bool)
         P, covered = interpolate_poses(self.stamps, self.poses, stamps)
         if max_gap_s is not None and len(self) > 1:
             k = np.clip(np.searchsorted(self.stamps, stamps, side="right"), 1, len(self) - 1)
