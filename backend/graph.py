@@ -142,13 +142,13 @@ def build_ba_problem(tracks: Tracks, poses: dict[int, np.ndarray], models: Facto
             graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T), models.fixed))
     obs_list: list[tuple[int, int]] = []
     use_mono = models.cfg.use_mono_observations
+    add, insert, observation_factor = graph.add, values.insert, models.observation_factor
     for lm in landmarks:
-        values.insert(L(lm), tracks.point_w(lm))
+        insert(L(lm), tracks.point_w(lm))
         for kf_id, o in tracks.observations(lm).items():
-            if not (use_mono or o.is_stereo):
-                continue
-            graph.add(models.observation_factor(o, lm))
-            obs_list.append((lm, kf_id))
+            if use_mono or o.is_stereo:
+                add(observation_factor(o, lm))
+                obs_list.append((lm, kf_id))
     for b in betweens:
         if b.a in in_graph and b.b in in_graph:
             graph.add(b.factor())
@@ -179,17 +179,12 @@ def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[
     n = len(obs)
     if n == 0:
         return np.zeros(0), np.zeros(0, bool)
-    P = np.empty((n, 3))
-    R = np.empty((n, 3, 3))
-    t = np.empty((n, 3))
-    meas = np.empty((n, 3))
-    for r, (lm, kf) in enumerate(obs):
-        o = tracks.observations(lm)[kf]
-        T = poses[kf]
-        R[r] = T[:3, :3]
-        t[r] = T[:3, 3]
-        P[r] = points[lm]
-        meas[r] = (o.uL, o.uR, o.v)
+    kfs = {kf: i for i, kf in enumerate(dict.fromkeys(kf for _, kf in obs))}
+    T = np.stack([poses[kf] for kf in kfs])
+    row = np.fromiter((kfs[kf] for _, kf in obs), np.intp, n)
+    R, t = T[row, :3, :3], T[row, :3, 3]
+    P = np.array([points[lm] for lm, _ in obs], float).reshape(n, 3)
+    meas = np.array([(o.uL, o.uR, o.v) for o in (tracks.observations(lm)[kf] for lm, kf in obs)], float)
     p_c = np.einsum("nji,nj->ni", R, P - t)          # R^T (p_w - t): world -> camera
     z = p_c[:, 2]
     uL, v, uR = project_stereo(camera, p_c)

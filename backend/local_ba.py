@@ -64,8 +64,7 @@ class LocalBAStats:
 
 def usable_landmark(tracks: Tracks, lm: int) -> bool:
     """A landmark enters BA once two keyframes observe it and at least one of them in stereo."""
-    obs = tracks.observations(lm)
-    return len(obs) >= 2 and any(o.is_stereo for o in obs.values())
+    return tracks.n_obs(lm) >= 2 and tracks.has_stereo(lm)
 
 
 def dynamic_landmarks(obs: list[tuple[int, int]], chi2: np.ndarray, stereo: np.ndarray, p_value: float,
@@ -205,7 +204,7 @@ def cull_landmarks(tracks: Tracks, candidates, newest_kf: int) -> int:
             continue
         obs = tracks.observations(lm)
         keep = len(obs) >= 2 or (len(obs) == 1 and newest_kf in obs)
-        if keep and any(o.is_stereo for o in obs.values()):
+        if keep and tracks.has_stereo(lm):
             continue
         tracks.remove_landmark(lm)
         n += 1

@@ -36,6 +36,7 @@ class Tracks:
     def __init__(self) -> None:
         self._points_w: dict[int, np.ndarray] = {}
         self._obs: dict[int, dict[int, Observation]] = {}     # landmark -> kf id -> observation
+        self._n_stereo: dict[int, int] = {}                   # landmark -> its stereo observations
         self._kf_kp: dict[int, dict[int, int]] = {}           # kf id -> keypoint index -> landmark
         self._next_id = 0
         self.n_observations = 0
@@ -47,6 +48,7 @@ class Tracks:
         self._next_id += 1
         self._points_w[lm] = np.asarray(point_w, dtype=float).reshape(3).copy()
         self._obs[lm] = {}
+        self._n_stereo[lm] = 0
         self.add_observation(lm, obs)
         return lm
 
@@ -59,6 +61,7 @@ class Tracks:
             return False
         per_lm[obs.kf_id] = obs
         kf_map[obs.kp_index] = lm
+        self._n_stereo[lm] += obs.is_stereo
         self.n_observations += 1
         return True
 
@@ -72,12 +75,14 @@ class Tracks:
         if obs is None:
             return
         del self._kf_kp[kf_id][obs.kp_index]
+        self._n_stereo[lm] -= obs.is_stereo
         self.n_observations -= 1
 
     def remove_landmark(self, lm: int) -> None:
         for kf_id in list(self._obs[lm]):
             self.remove_observation(lm, kf_id)
         del self._obs[lm]
+        del self._n_stereo[lm]
         del self._points_w[lm]
 
     # --- queries ------------------------------------------------------------------------------
@@ -95,7 +100,7 @@ class Tracks:
         return len(self._obs[lm])
 
     def has_stereo(self, lm: int) -> bool:
-        return any(o.is_stereo for o in self._obs[lm].values())
+        return self._n_stereo[lm] > 0
 
     def landmarks_of_keyframe(self, kf_id: int) -> list[int]:
         """Landmarks keyframe `kf_id` observes."""

@@ -75,6 +75,27 @@ def test_observation_chi2_is_the_whitened_error_of_the_stereo_and_projection_fac
         assert chi2[r] > 1.0
 
 
+def test_has_stereo_follows_every_added_and_removed_observation():
+    rng = np.random.default_rng(3)
+    tracks = Tracks()
+    for step in range(600):
+        ids = tracks.ids()
+        action = rng.integers(4) if ids else 0
+        stereo_uR = 280.0 if rng.random() < 0.5 else math.nan
+        if action == 0:
+            tracks.new_landmark(rng.normal(size=3), Observation(int(rng.integers(8)), step, 300.0, stereo_uR, 170.0))
+        elif action == 1:
+            tracks.add_observation(int(rng.choice(ids)), Observation(int(rng.integers(8)), step, 300.0, stereo_uR, 170.0))
+        elif action == 2:
+            lm = int(rng.choice(ids))
+            if tracks.n_obs(lm):
+                tracks.remove_observation(lm, int(rng.choice(list(tracks.observations(lm)))))
+        else:
+            tracks.remove_landmark(int(rng.choice(ids)))
+        for lm in tracks.ids():
+            assert tracks.has_stereo(lm) == any(o.is_stereo for o in tracks.observations(lm).values())
+    assert len(tracks) > 10
+
 # --- tracks and local BA -----------------------------------------------------------------------
 def test_landmarks_persist_across_keyframes_and_sit_at_the_true_points():
     rng, poses, pts, _ = _scene()
