@@ -170,6 +170,8 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
         if seq.calibration is None:
             raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
                             f"or put {bag.stem}.calib.yaml beside the bag")
+        if tracking is not None:
+            tracking.hand_over(seq)     # its index and ground truth: the tracker does not read the bag twice
         if record is not None:
             _check_record_path(Path(record), overwrite)
         lidar_request(cfg, seq)     # a LiDAR map asked for without its topic or extrinsic fails here

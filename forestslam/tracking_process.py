@@ -6,8 +6,10 @@ own odometry). So the stages can run side by side and give exactly the numbers o
 order, only sooner: while the back end optimises one keyframe's window, the tracker already
 follows the next frames. A thread would not do: GTSAM keeps Python's GIL for a whole
 optimisation, which would stall tracking (about half a second for a final BA). The tracker's
-process reads the sequence itself, rectifies, degrades and tracks, and sends its results through
-a bounded queue (a slow back end holds tracking back instead of filling memory); its log
+process loads its networks, takes the sequence the run's process opened meanwhile (the bag's
+index and ground truth, `hand_over`), reads the frames, rectifies, degrades and tracks, and
+sends its results through a bounded queue (a slow back end holds tracking back instead of
+filling memory); its log
 records go to the run's log through the same queue. Errors in it (a corrupt bag) are raised
 again in the run's process, as they were.
 
@@ -217,7 +219,18 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
 
 
-def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, requests, replies) -> None:
+def _handed_sequence(sequences):
+    """The sequence the run's process opened (None: open it here), waited for while the run's
+    process is alive."""
+    while True:
+        try:
+            return sequences.get(timeout=1.0)
+        except queue.Empty:
+            _check_parent()
+
+
+def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, requests, replies,
+            sequences) -> None:
     keep_freed_memory()
     root = logging.getLogger()
     root.handlers[:] = [_ToQueue(q)]
@@ -229,8 +242,8 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, 
         from frontend.tracker import Tracker
 
         cfg = config_from_dict(cfg_dict)
-        seq = open_sequence(Path(bag), cfg.dataset, calibration=calibration)
-        frontend = _make_frontend(cfg)
+        frontend = _make_frontend(cfg)     # torch and the networks first: the run's process opens the sequence meanwhile
+        seq = _handed_sequence(sequences) or open_sequence(Path(bag), cfg.dataset, calibration=calibration)
         server = _MatchServer(frontend, requests, replies)
         tracker = Tracker(frontend, seq.calibration.rectified_camera, cfg.stereo, cfg.odometry)
         for t in track_frames(cfg, seq, tracker):
@@ -256,11 +269,13 @@ class TrackingProcess:
         ctx = mp.get_context("spawn")       # fork would copy torch's thread pools in an unknown state
         self._q = ctx.Queue(maxsize=QUEUE_FRAMES)
         self._requests, self._replies = ctx.Queue(), ctx.Queue()      # RemoteMatcher's
+        self._sequences = ctx.Queue(maxsize=1)                       # hand_over's
         self._proc = ctx.Process(target=_worker, name="forest-slam-tracking", daemon=True,
                                  args=(cfg.model_dump(mode="json"), str(bag), calibration,
                                        # the run log keeps INFO (it is set up after this starts), -v debug
                                        min(logging.INFO, logging.getLogger().getEffectiveLevel()), self._q,
-                                       self._requests, self._replies))
+                                       self._requests, self._replies, self._sequences))
+        self._handed = False
         self._features = cfg.features.name
         self._matcher: RemoteMatcher | None = None
         self.summary: TrackingSummary | None = None
@@ -284,8 +299,16 @@ class TrackingProcess:
         if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=10)
-        for q in (self._q, self._requests, self._replies):
+        for q in (self._q, self._requests, self._replies, self._sequences):
             q.close()
+
+    def hand_over(self, seq) -> None:
+        """Give the tracking process `seq`, the sequence this process opened (the bag's index and
+        ground truth), so that it need not open the bag again; without it, it opens the bag itself
+        when iterated."""
+        if not self._handed:
+            self._sequences.put(seq)
+            self._handed = True
 
     def matcher(self) -> "RemoteMatcher":
         """The tracking process's front end as a matcher for LoopClosing (one for the process)."""
@@ -294,6 +317,9 @@ class TrackingProcess:
         return self._matcher
 
     def __iter__(self) -> Iterator[Tracked]:
+        if not self._handed:
+            self._sequences.put(None)
+            self._handed = True
         while True:
             try:
                 msg = self._q.get(timeout=1.0)

@@ -123,6 +123,23 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag, monkeypa
         np.testing.assert_array_equal(got.confidence, want.confidence)
 
 
+def test_the_tracking_process_tracks_the_sequence_handed_to_it(tiny_bag):
+    """The run's process opens the sequence and hands it over (`hand_over`): the tracking process
+    reads those frames and does not index the bag again; without it, it opens the bag itself."""
+    from forestslam.datasets.sequence import open_sequence
+    from forestslam.tracking_process import TrackingProcess
+
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf"])
+    first = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "dataset.max_frames=5"])
+    handed = open_sequence(tiny_bag, first.dataset)          # five frames where the tracker's config has 36
+    with TrackingProcess(cfg, tiny_bag, handed.calibration) as tracking:
+        tracking.hand_over(handed)
+        stamps = [t.result.stamp for t in tracking]
+    np.testing.assert_array_equal(stamps, handed.stamps)
+    with TrackingProcess(cfg, tiny_bag, handed.calibration) as tracking:
+        assert len(list(tracking)) == len(open_sequence(tiny_bag, cfg.dataset)) == 36
+
+
 def test_the_tracking_process_keeps_freed_memory_for_the_next_block():
     """keep_freed_memory (called first in the tracking process): a 64 MB block freed and asked for
     again comes back without page faults; with glibc's defaults every such block is mapped afresh."""
