@@ -142,13 +142,13 @@ def build_ba_problem(tracks: Tracks, poses: dict[int, np.ndarray], models: Facto
             graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T), models.fixed))
     obs_list: list[tuple[int, int]] = []
     use_mono = models.cfg.use_mono_observations
-    add, insert, observation_factor = graph.add, values.insert, models.observation_factor
     for lm in landmarks:
-        insert(L(lm), tracks.point_w(lm))
+        values.insert(L(lm), tracks.point_w(lm))
         for kf_id, o in tracks.observations(lm).items():
-            if use_mono or o.is_stereo:
-                add(observation_factor(o, lm))
-                obs_list.append((lm, kf_id))
+            if not (use_mono or o.is_stereo):
+                continue
+            graph.add(models.observation_factor(o, lm))
+            obs_list.append((lm, kf_id))
     for b in betweens:
         if b.a in in_graph and b.b in in_graph:
             graph.add(b.factor())

@@ -80,12 +80,13 @@ def test_has_stereo_follows_every_added_and_removed_observation():
     tracks = Tracks()
     for step in range(600):
         ids = tracks.ids()
-        action = rng.integers(4) if ids else 0
+        action = rng.choice(4, p=[0.4, 0.3, 0.2, 0.1]) if ids else 0   # add, re-observe, drop one, drop all
         stereo_uR = 280.0 if rng.random() < 0.5 else math.nan
+        obs = Observation(int(rng.integers(8)), step, 300.0, stereo_uR, 170.0)
         if action == 0:
-            tracks.new_landmark(rng.normal(size=3), Observation(int(rng.integers(8)), step, 300.0, stereo_uR, 170.0))
+            tracks.new_landmark(rng.normal(size=3), obs)
         elif action == 1:
-            tracks.add_observation(int(rng.choice(ids)), Observation(int(rng.integers(8)), step, 300.0, stereo_uR, 170.0))
+            tracks.add_observation(int(rng.choice(ids)), obs)
         elif action == 2:
             lm = int(rng.choice(ids))
             if tracks.n_obs(lm):
@@ -95,6 +96,7 @@ def test_has_stereo_follows_every_added_and_removed_observation():
         for lm in tracks.ids():
             assert tracks.has_stereo(lm) == any(o.is_stereo for o in tracks.observations(lm).values())
     assert len(tracks) > 10
+
 
 # --- tracks and local BA -----------------------------------------------------------------------
 def test_landmarks_persist_across_keyframes_and_sit_at_the_true_points():
