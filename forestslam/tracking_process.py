@@ -9,9 +9,8 @@ optimisation, which would stall tracking (about half a second for a final BA). T
 process loads its networks, takes the sequence the run's process opened meanwhile (the bag's
 index and ground truth, `hand_over`), reads the frames, rectifies, degrades and tracks, and
 sends its results through a bounded queue (a slow back end holds tracking back instead of
-filling memory); its log
-records go to the run's log through the same queue. Errors in it (a corrupt bag) are raised
-again in the run's process, as they were.
+filling memory); its log records go to the run's log through the same queue. Errors in it (a
+corrupt bag) are raised again in the run's process, as they were.
 
 LoopClosing's feature matching is done here too, on request (`RemoteMatcher`, answered between
 frames by the front end that tracks): the networks are loaded once, in this process, and the
@@ -224,9 +223,11 @@ def _handed_sequence(sequences):
     process is alive."""
     while True:
         try:
-            return sequences.get(timeout=1.0)
+            pickled = sequences.get(timeout=1.0)
         except queue.Empty:
             _check_parent()
+            continue
+        return None if pickled is None else pickle.loads(pickled)
 
 
 def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, requests, replies,
@@ -243,7 +244,9 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, 
 
         cfg = config_from_dict(cfg_dict)
         frontend = _make_frontend(cfg)     # torch and the networks first: the run's process opens the sequence meanwhile
-        seq = _handed_sequence(sequences) or open_sequence(Path(bag), cfg.dataset, calibration=calibration)
+        seq = _handed_sequence(sequences)
+        if seq is None:
+            seq = open_sequence(Path(bag), cfg.dataset, calibration=calibration)
         server = _MatchServer(frontend, requests, replies)
         tracker = Tracker(frontend, seq.calibration.rectified_camera, cfg.stereo, cfg.odometry)
         for t in track_frames(cfg, seq, tracker):
@@ -307,7 +310,7 @@ class TrackingProcess:
         ground truth), so that it need not open the bag again; without it, it opens the bag itself
         when iterated."""
         if not self._handed:
-            self._sequences.put(seq)
+            self._sequences.put(pickle.dumps(seq))    # now: the queue's thread would pickle it later
             self._handed = True
 
     def matcher(self) -> "RemoteMatcher":
