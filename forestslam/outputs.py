@@ -170,11 +170,12 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
     Completeness counts the scan points the keyframe cameras could see within the map's range,
     accuracy the map points within that range of a keyframe; point-to-mesh where the scan has a
     mesh (`find_gt_mesh`), else point-to-plane."""
-    from mapping.evaluate import evaluate_map, error_image
+    from mapping.evaluate import error_image, evaluate_map, ground_truth
 
     from mapping.fusion import read_gt
 
     gt_pts, gt_normals, gt_mesh = read_gt(gt_map, find_gt_mesh(cfg, gt_map))
+    surface = ground_truth(gt_pts, gt_normals, gt_mesh=gt_mesh)     # one spacing and KD-tree for every map
     res = {}
     for name, pcd in maps.items():
         traj = cam_traj[name]
@@ -185,8 +186,8 @@ def _evaluate_maps(cfg: Config, maps, gt_map: Path, cam_traj, kf_poses_by_name, 
         ids = sorted(kf)
         if len(ids) > MAX_VISIBILITY_POSES:  # about 1 s each; an even subset sees the same region
             ids = [ids[k] for k in np.linspace(0, len(ids) - 1, MAX_VISIBILITY_POSES).round().astype(int)]
-        m = evaluate_map(np.asarray(pcd.points), gt_pts, T_gt_world=T_gt_est, gt_normals=gt_normals,
-                         gt_mesh=gt_mesh, observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
+        m = evaluate_map(np.asarray(pcd.points), surface, T_gt_world=T_gt_est,
+                         observed_poses=np.stack([kf[i] for i in ids]), camera=camera,
                          observed_positions=np.stack([kf[i][:3, 3] for i in sorted(kf)]), max_range=max_range)
         res[name] = m.to_dict()
         if name == best:

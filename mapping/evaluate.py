@@ -393,9 +393,10 @@ def _summary(acc: np.ndarray, comp: np.ndarray, thresholds) -> dict:
                 chamfer=0.5 * (am + cm), precision=P, recall=R, fscore=F)
 
 
-class _Surface:
-    """The ground truth that accuracy is measured against: the scan (points, normals, spacing) and
-    optionally its mesh."""
+class GroundTruth:
+    """The ground truth that maps are measured against: the scan (points, normals, spacing, its
+    KD-tree) and optionally its mesh. Build it once with `ground_truth` to compare several maps
+    with one scan (`evaluate_map` builds one per call when given the scan's points)."""
 
     def __init__(self, G: np.ndarray, normals: np.ndarray | None, mesh) -> None:
         self.points = G
@@ -417,8 +418,10 @@ class _Surface:
         return ("point_to_mesh" if self.mesh is not None else "point_to_plane"), d
 
 
-def _ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None, gt_voxel_size: float | None,
-                  gt_mesh) -> _Surface:
+def ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None = None, gt_voxel_size: float | None = None,
+                 gt_mesh=None) -> GroundTruth:
+    """The scan (M,3) with its normals (estimated when None), voxelised at `gt_voxel_size` first
+    when given, and its mesh (see `evaluate_map`), ready for `evaluate_map`."""
     G = np.asarray(gt_points, dtype=float).reshape(-1, 3)
     N = None if gt_normals is None else np.asarray(gt_normals, dtype=float).reshape(-1, 3)
     if N is not None and len(N) != len(G):
@@ -438,7 +441,7 @@ def _ground_truth(gt_points: np.ndarray, gt_normals: np.ndarray | None, gt_voxel
         norm = np.linalg.norm(N, axis=1, keepdims=True)
         if not np.allclose(norm, 1.0, atol=1e-6):       # a scan's normals are mostly unit already: no copy
             N = N / np.maximum(norm, 1e-12)
-    return _Surface(G, N, gt_mesh)
+    return GroundTruth(G, N, gt_mesh)
 
 
 def _observed(G: np.ndarray, T: np.ndarray, positions, poses, camera, max_range: float, tree=None, mesh=None):
@@ -472,7 +475,7 @@ def _spacing_warnings(thresholds, spacing: float) -> list[str]:
     return out
 
 
-def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: np.ndarray | None = None,
+def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray | GroundTruth, *, T_gt_world: np.ndarray | None = None,
                  observed_positions: np.ndarray | None = None, max_range: float = 15.0, icp: bool = False,
                  icp_method: Literal["point_to_point", "point_to_plane"] = "point_to_plane",
                  icp_max_distance: float = 0.5, icp_iterations: int = 50,
@@ -480,7 +483,8 @@ def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: n
                  gt_voxel_size: float | None = None, observed_poses: np.ndarray | None = None,
                  camera: StereoCamera | None = None, gt_normals: np.ndarray | None = None,
                  gt_mesh=None) -> MapMetrics:
-    """Compare a map (N,3, world frame) with a ground-truth scan (M,3, GT frame).
+    """Compare a map (N,3, world frame) with a ground-truth scan (M,3, GT frame), or with a
+    `GroundTruth` built from one (`ground_truth`: its normals, mesh and voxel size are its own).
 
     `T_gt_world` (4x4) maps world points (map, camera positions and poses) into the GT frame
     (identity when None). Which GT points count for completeness (`crop` in the result):
@@ -505,7 +509,13 @@ def evaluate_map(map_points: np.ndarray, gt_points: np.ndarray, *, T_gt_world: n
         raise ValueError(f"T_gt_world must be 4x4, got {T.shape}")
     P = np.asarray(map_points, dtype=float).reshape(-1, 3)
     P = transform_points(T, P[np.isfinite(P).all(axis=1)])
-    gt = _ground_truth(gt_points, gt_normals, gt_voxel_size, gt_mesh)
+    if isinstance(gt_points, GroundTruth):
+        if gt_normals is not None or gt_voxel_size or gt_mesh is not None:
+            raise ValueError("evaluate_map: a GroundTruth carries its own normals, mesh and voxel size; "
+                             "give gt_normals, gt_voxel_size and gt_mesh to `ground_truth` instead")
+        gt = gt_points
+    else:
+        gt = ground_truth(gt_points, gt_normals, gt_voxel_size, gt_mesh)
     G = gt.points
     obs, crop, rng, pos = _observed(G, T, observed_positions, observed_poses, camera, max_range, gt.tree, gt.mesh)
     G_obs = G if obs is None else G[obs]

@@ -371,6 +371,28 @@ def test_raycast_visibility_is_exact_behind_a_thin_post():
     assert m.accuracy_median < 1e-4
 
 
+def test_maps_compared_with_one_prepared_ground_truth_score_as_alone():
+    """`ground_truth` once for several maps (the run's SLAM and odometry maps): each map's metrics
+    are those of its own `evaluate_map` call on the scan; a GroundTruth with its own normals or
+    mesh given again is refused."""
+    from mapping.evaluate import ground_truth
+
+    quads = [[(-6, -4, 0), (14, -4, 0), (14, 4, 0), (-6, 4, 0)], [(5, -1, 0), (5, 1, 0), (5, 1, 2), (5, -1, 2)]]
+    V = np.array([v for q in quads for v in q], float)
+    F = np.array([f for i in range(len(quads)) for f in ((4 * i, 4 * i + 1, 4 * i + 2), (4 * i, 4 * i + 2, 4 * i + 3))])
+    gt = _corridor()
+    rng = np.random.default_rng(4)
+    maps = [gt[::3] + rng.normal(0, 0.01, (len(gt[::3]), 3)), gt[1::2] + [0.0, 0.0, 0.03]]
+    shared = ground_truth(gt, gt_mesh=(V, F))
+    for P, T in zip(maps, (np.eye(4), make_T(np.eye(3), [0.0, 0.02, 0.0]))):
+        kw = dict(T_gt_world=T, observed_poses=T_W_CAM[None], camera=CAM, max_range=12.0)
+        alone = evaluate_map(P, gt, gt_mesh=(V, F), **kw).to_dict()
+        assert evaluate_map(P, shared, **kw).to_dict() == alone
+        assert alone["crop"] == "raycast" and alone["n_gt_observed"] > 100
+    with pytest.raises(ValueError, match="GroundTruth carries its own"):
+        evaluate_map(maps[0], shared, gt_mesh=(V, F))
+
+
 def test_visibility_mask_keeps_what_a_camera_sees():
     from mapping.evaluate import visibility_mask
 

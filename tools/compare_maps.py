@@ -24,7 +24,7 @@ def main() -> None:
     from forestslam.datasets.trajectory import Trajectory
     from forestslam.outputs import alignment_transform
     from forestslam.paths import config_path
-    from mapping.evaluate import evaluate_map
+    from mapping.evaluate import evaluate_map, ground_truth
     from mapping.fusion import read_ply
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -36,7 +36,7 @@ def main() -> None:
 
     seq = open_sequence(args.bag, load_config(config_path("synthetic.yaml")).dataset)
     gt, cam, T_left_rect = seq.ground_truth, seq.calibration.rectified_camera, seq.calibration.T_left_rectleft
-    scan = np.asarray(read_ply(args.bag.with_suffix(".gt_map.ply")).points)
+    scan = ground_truth(np.asarray(read_ply(args.bag.with_suffix(".gt_map.ply")).points))   # once for every run
     first = Trajectory.read_tum(args.runs[0] / "trajectory_slam.tum")
     idx = np.linspace(0, len(first) - 1, args.poses).round().astype(int)
     print("| run | map points | accuracy median / p90 cm | completeness median / p90 cm | P / R / F @10 cm | F @5 cm |")
