@@ -335,6 +335,13 @@ def _corridor(spacing: float = 0.05) -> np.ndarray:
 T_W_CAM = make_T(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.0, 0.0, 1.0])
 
 
+def _quad_mesh(quads) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, triangles) of planar quads given by their four corners in order, two triangles each."""
+    V = np.array([v for q in quads for v in q], float)
+    F = np.array([f for i in range(len(quads)) for f in ((4 * i, 4 * i + 1, 4 * i + 2), (4 * i, 4 * i + 2, 4 * i + 3))])
+    return V, F
+
+
 def test_raycast_visibility_is_exact_behind_a_thin_post():
     """The corridor as triangles with a post 10 cm wide at x = 3 (under 2 px at 1/4 scale from 3 m):
     ray-cast against the mesh, every scan point is seen exactly when the geometry says it is."""
@@ -343,8 +350,7 @@ def test_raycast_visibility_is_exact_behind_a_thin_post():
     quads = [[(-6, -4, 0), (14, -4, 0), (14, 4, 0), (-6, 4, 0)],           # ground
              [(5, -1, 0), (5, 1, 0), (5, 1, 2), (5, -1, 2)],               # wall
              [(3, -0.05, 0), (3, 0.05, 0), (3, 0.05, 2), (3, -0.05, 2)]]   # post
-    V = np.array([v for q in quads for v in q], float)
-    F = np.array([f for i in range(len(quads)) for f in ((4 * i, 4 * i + 1, 4 * i + 2), (4 * i, 4 * i + 2, 4 * i + 3))])
+    V, F = _quad_mesh(quads)
     py, pz = np.meshgrid(np.arange(-0.04, 0.05, 0.02), np.arange(0.05, 2, 0.05))
     gt = np.concatenate([_corridor(), np.c_[np.full(py.size, 3.0), py.ravel(), pz.ravel()]])
     vis = raycast_visibility_mask(gt, T_W_CAM[None], CAM, 12.0, MeshSurface((V, F)))
@@ -378,8 +384,7 @@ def test_maps_compared_with_one_prepared_ground_truth_score_as_alone():
     from mapping.evaluate import ground_truth
 
     quads = [[(-6, -4, 0), (14, -4, 0), (14, 4, 0), (-6, 4, 0)], [(5, -1, 0), (5, 1, 0), (5, 1, 2), (5, -1, 2)]]
-    V = np.array([v for q in quads for v in q], float)
-    F = np.array([f for i in range(len(quads)) for f in ((4 * i, 4 * i + 1, 4 * i + 2), (4 * i, 4 * i + 2, 4 * i + 3))])
+    V, F = _quad_mesh(quads)
     gt = _corridor()
     rng = np.random.default_rng(4)
     maps = [gt[::3] + rng.normal(0, 0.01, (len(gt[::3]), 3)), gt[1::2] + [0.0, 0.0, 0.03]]
