@@ -307,10 +307,11 @@ class TrackingProcess:
 
     def hand_over(self, seq) -> None:
         """Give the tracking process `seq`, the sequence this process opened (the bag's index and
-        ground truth), so that it need not open the bag again; without it, it opens the bag itself
-        when iterated."""
+        ground truth), so that it need not open the bag again; None (what iterating without a
+        hand-over sends): it opens the bag itself. Only the first hand-over counts."""
         if not self._handed:
-            self._sequences.put(pickle.dumps(seq))    # now: the queue's thread would pickle it later
+            # pickled now: the queue's thread would pickle it later, after this process may have changed it
+            self._sequences.put(None if seq is None else pickle.dumps(seq))
             self._handed = True
 
     def matcher(self) -> "RemoteMatcher":
@@ -320,9 +321,7 @@ class TrackingProcess:
         return self._matcher
 
     def __iter__(self) -> Iterator[Tracked]:
-        if not self._handed:
-            self._sequences.put(None)
-            self._handed = True
+        self.hand_over(None)
         while True:
             try:
                 msg = self._q.get(timeout=1.0)
