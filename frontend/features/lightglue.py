@@ -197,7 +197,8 @@ class AlikedLightGlue(_LightGlueMatcher):
         return True
 
     def dense_map(self, x):
-        """ALIKED's (feature map, score maps B x H x W numpy) of B x 3 x H x W images, by the runtime chosen."""
+        """ALIKED's full (feature map, score maps B x H x W numpy) of B x 3 x H x W images, by the
+        runtime chosen (the torch runtime's extraction builds neither in full: aliked_net)."""
         if not self.uses_openvino:
             feature_map, score_map = self._aliked.extract_dense_map(x)
             return feature_map, score_map[:, 0].float().cpu().numpy()     # one host copy per image
@@ -212,14 +213,23 @@ class AlikedLightGlue(_LightGlueMatcher):
     def _detect(self, images: list[np.ndarray]) -> list[RawFeatures]:
         import torch
 
+        from frontend.features.aliked_net import AlikedMaps, describe
+
         x = _images_to_tensor(images, self.device).contiguous(memory_format=torch.channels_last)  # B x 3 x H x W
         h, w = x.shape[-2:]
+        wh = torch.tensor([w - 1, h - 1], dtype=torch.float32, device=x.device)
         with torch.inference_mode():
-            feature_map, maps = self.dense_map(x)
+            if self.uses_openvino:
+                feature_map, maps = self.dense_map(x)
+            else:       # the feature map only where the descriptor head reads it (aliked_net)
+                net = AlikedMaps(self._aliked, x)
+                maps = net.scores.float().cpu().numpy()                         # one host copy per batch
             found = [aliked_keypoints(m, **self._detect_args) for m in maps]
-            wh = torch.tensor([w - 1, h - 1], dtype=torch.float32, device=x.device)
             kpts = [torch.from_numpy(uv).to(x.device) / wh * 2 - 1 for uv, _ in found]   # [-1, 1], as DKD
-            descs, _ = self._aliked.desc_head(feature_map, kpts)
+            if self.uses_openvino:
+                descs, _ = self._aliked.desc_head(feature_map, kpts)
+            else:
+                descs = [describe(self._aliked.desc_head, net, i, k) for i, k in enumerate(kpts)]
         return [RawFeatures(uv.reshape(-1, 2), d.reshape(len(uv), -1).float().cpu().numpy(), s)
                 for (uv, s), d in zip(found, descs)]
 
