@@ -197,11 +197,10 @@ class AlikedLightGlue(_LightGlueMatcher):
         return True
 
     def dense_map(self, x):
-        """ALIKED's full (feature map, score maps B x H x W numpy) of B x 3 x H x W images, by the
-        runtime chosen (the torch runtime's extraction builds neither in full: aliked_net)."""
+        """OpenVINO's ALIKED (feature map, score maps B x H x W numpy) of B x 3 x H x W images
+        (`runtime: openvino`; the torch runtime builds neither in full: aliked_net)."""
         if not self.uses_openvino:
-            feature_map, score_map = self._aliked.extract_dense_map(x)
-            return feature_map, score_map[:, 0].float().cpu().numpy()     # one host copy per image
+            raise FeatureFrontendError("dense_map is the OpenVINO runtime's; this front end runs torch")
         if self._dense is None:
             import torch
             from frontend.features.openvino_dense import OpenVinoDenseMap
