@@ -240,10 +240,12 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, 
         from forestslam.config import config_from_dict
         from forestslam.datasets.sequence import open_sequence
         from forestslam.pipeline import _make_frontend
+        from frontend import patch_kernels
         from frontend.tracker import Tracker
 
         cfg = config_from_dict(cfg_dict)
         frontend = _make_frontend(cfg)     # torch and the networks first: the run's process opens the sequence meanwhile
+        patch_kernels.load()               # and the compiled Lucas-Kanade (about 1.5 s with numba's import)
         seq = _handed_sequence(sequences)
         if seq is None:
             seq = open_sequence(Path(bag), cfg.dataset, calibration=calibration)

@@ -15,7 +15,6 @@ then independent of each other.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 
@@ -105,88 +104,21 @@ def track_warped(anchor: np.ndarray, cur: np.ndarray, uv_anchor: np.ndarray, uv_
     its template is flat or singular, it leaves the image, does not converge, ends more than
     `max_px` from `uv_init`, or the patches' normalised cross-correlation there is below `min_ncc`
     (occlusion, a patch across a depth edge); those rows keep `uv_init`."""
-    uv_init = np.asarray(uv_init, np.float64).reshape(-1, 2)
+    from frontend import patch_kernels
+
+    uv_init = np.ascontiguousarray(uv_init, np.float64).reshape(-1, 2)
     n = len(uv_init)
     if n == 0:
         return uv_init.copy(), np.zeros(0, bool)
-    anchor = np.asarray(anchor, np.float32)
-    cur = np.asarray(cur, np.float32)
-    half = int(window_px) // 2
-    r = np.arange(-half - 1, half + 2, dtype=np.float64)          # one pixel of margin for gradients
-    gx, gy = np.meshgrid(r, r)
-    ox, oy = gx.reshape(-1), gy.reshape(-1)                       # (S*S,) current-image offsets
-    S = len(r)
     J = np.asarray(J, np.float64).reshape(n, 2, 2)
     det_j = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
     invertible = np.isfinite(det_j) & (np.abs(det_j) > 1e-6)
     Jinv = np.repeat(np.eye(2)[None], n, axis=0)
     Jinv[invertible] = np.linalg.inv(J[invertible])
-    ua = np.asarray(uv_anchor, np.float64).reshape(-1, 2)
-    sx = ua[:, 0:1] + (Jinv[:, 0, 0:1] * ox + Jinv[:, 0, 1:2] * oy)
-    sy = ua[:, 1:2] + (Jinv[:, 1, 0:1] * ox + Jinv[:, 1, 1:2] * oy)
-    src_ok = np.isfinite(sx).all(axis=1) & np.isfinite(sy).all(axis=1)
-    if not src_ok.all():
-        sx, sy = np.nan_to_num(sx, nan=-1e6), np.nan_to_num(sy, nan=-1e6)
-    T = _remap(anchor, sx, sy).reshape(n, S, S)
-    G = np.stack([0.5 * (T[:, 1:-1, 2:] - T[:, 1:-1, :-2]),
-                  0.5 * (T[:, 2:, 1:-1] - T[:, :-2, 1:-1])], 1).reshape(n, 2, -1)   # (N,2,P) template gradients
-    T = T[:, 1:-1, 1:-1].reshape(n, -1)
-    P = T.shape[1]
-    ix = gx[1:-1, 1:-1].reshape(-1)
-    iy = gy[1:-1, 1:-1].reshape(-1)
-    Tz = T - T.mean(axis=1, keepdims=True)
-    tt = np.einsum("np,np->n", Tz, Tz)
-    t_std = np.sqrt(tt / P)
-    Hs = np.einsum("nkp,nlp->nkl", G, G)
-    det = Hs[:, 0, 0] * Hs[:, 1, 1] - Hs[:, 0, 1] ** 2
-    ok = np.isfinite(det) & (det > 1e-6 * np.maximum(Hs[:, 0, 0] + Hs[:, 1, 1], 1e-12) ** 2) & (t_std > 1.0)
-    ok &= invertible & src_ok
-    Hinv = np.zeros_like(Hs)
-    Hinv[ok] = np.linalg.inv(Hs[ok])
-    # sum(G e) = sum(G I) - mean(I) sum(G) - gain sum(G Tz), with e = Iz - gain Tz
-    sG = G.sum(axis=2)
-    sGT = np.einsum("nkp,np->nk", G, Tz)
-    p = uv_init.copy()
-    converged = np.zeros(n, bool)
-    act = np.flatnonzero(ok)
-    # the rows still iterating, their arrays compacted as rows converge or fail
-    a_G, a_H, a_sG, a_sGT, a_t = G[act], Hinv[act], sG[act], sGT[act], np.maximum(t_std[act], 1e-9)
-    pa = p[act]
-    for _ in range(iterations):
-        if not act.size:
-            break
-        if np.isfinite(pa).all():
-            I = _remap(cur, pa[:, 0:1] + ix, pa[:, 1:2] + iy)
-        else:
-            I = _remap(cur, np.nan_to_num(pa[:, 0:1] + ix, nan=-1e6), np.nan_to_num(pa[:, 1:2] + iy, nan=-1e6))
-        m = I.mean(axis=1)
-        Iz = I - m[:, None]
-        gain = np.sqrt(np.einsum("np,np->n", Iz, Iz) / P) / a_t
-        b = np.einsum("nkp,np->nk", a_G, I) - m[:, None] * a_sG - gain[:, None] * a_sGT
-        b /= np.maximum(gain, 1e-9)[:, None]
-        dp = np.einsum("nij,nj->ni", a_H, b)
-        pa -= dp
-        step = np.einsum("ni,ni->n", dp, dp) < eps_px * eps_px
-        stop = step | ~np.isfinite(pa).all(axis=1)
-        if stop.any():
-            converged[act[step]] = True
-            p[act[stop]] = pa[stop]
-            keep = ~stop
-            act, pa = act[keep], pa[keep]
-            a_G, a_H, a_sG, a_sGT, a_t = a_G[keep], a_H[keep], a_sG[keep], a_sGT[keep], a_t[keep]
-    p[act] = pa
-    fin = np.isfinite(p).all(axis=1)
-    q = np.where(fin[:, None], p, -1e6)
-    I = _remap(cur, q[:, 0:1] + ix, q[:, 1:2] + iy)
-    Iz = I - I.mean(axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ncc = np.einsum("np,np->n", Iz, Tz) / np.sqrt(np.einsum("np,np->n", Iz, Iz) * tt)
-    ok &= np.nan_to_num(ncc, nan=-1.0) >= min_ncc
-    h, w = cur.shape[:2]
-    ok &= converged & fin
-    ok &= (p[:, 0] >= half) & (p[:, 1] >= half) & (p[:, 0] < w - half - 1) & (p[:, 1] < h - half - 1)
-    ok &= np.linalg.norm(p - uv_init, axis=1) <= max_px
-    return np.where(ok[:, None], p, uv_init), ok
+    return patch_kernels.track_rows(
+        np.ascontiguousarray(anchor, np.float32), np.ascontiguousarray(cur, np.float32),
+        np.ascontiguousarray(uv_anchor, np.float64).reshape(-1, 2), uv_init, Jinv, invertible,
+        int(window_px) // 2, int(iterations), float(eps_px), float(max_px), float(min_ncc))
 
 
 def track_patches(ref: np.ndarray, cur: np.ndarray, uv_ref: np.ndarray, uv_init: np.ndarray, window_px: int = 11,
@@ -210,9 +142,3 @@ def photometric_normalised(grey: np.ndarray, mean: float = 128.0, std: float = 4
         return np.asarray(grey, np.uint8)
     out = (g - np.float32(g.mean())) * np.float32(std / s) + np.float32(mean)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
-
-
-def _remap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N,P) float64 of a float32 grey image at finite positions x, y (N,P); NaN outside."""
-    return cv2.remap(image, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan).astype(np.float64)
