@@ -245,7 +245,7 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, 
 
         cfg = config_from_dict(cfg_dict)
         frontend = _make_frontend(cfg)     # torch and the networks first: the run's process opens the sequence meanwhile
-        patch_kernels.load()               # and the compiled Lucas-Kanade (about 1.5 s with numba's import)
+        patch_kernels.load()               # and the compiled Lucas-Kanade (numba: about 0.4 s)
         seq = _handed_sequence(sequences)
         if seq is None:
             seq = open_sequence(Path(bag), cfg.dataset, calibration=calibration)
