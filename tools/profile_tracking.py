@@ -44,12 +44,14 @@ def main() -> int:
     from forestslam.datasets.sequence import open_sequence
     from forestslam.pipeline import _make_frontend, find_calibration
     from forestslam.tracking_process import track_frames
+    from frontend import patch_kernels
     from frontend.tracker import Tracker
 
     overrides = list(args.set) + ([f"features.name={args.features}"] if args.features else [])
     cfg = load_config(args.config, overrides)
     seq = open_sequence(args.bag, cfg.dataset, calibration=find_calibration(cfg, args.bag, None))
     tracker = Tracker(_make_frontend(cfg), seq.calibration.rectified_camera, cfg.stereo, cfg.odometry)
+    patch_kernels.load()
     t1 = time.perf_counter()
     prof = cProfile.Profile() if args.profile else None
     r0 = resource.getrusage(resource.RUSAGE_SELF)
@@ -62,7 +64,7 @@ def main() -> int:
     t3 = time.perf_counter()
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     wall = t3 - t2
-    print(f"{args.bag.name} {cfg.features.name}: setup {t1 - t0:.2f} s (imports, sequence, networks); "
+    print(f"{args.bag.name} {cfg.features.name}: setup {t1 - t0:.2f} s (imports, sequence, networks, kernels); "
           f"tracking {n} frames in {wall:.2f} s ({n / wall:.2f} frames/s), {tracker.stats['keyframes']} keyframes; "
           f"CPU user {r1.ru_utime - r0.ru_utime:.2f} s, kernel {r1.ru_stime - r0.ru_stime:.2f} s, "
           f"{r1.ru_minflt - r0.ru_minflt} page faults"
