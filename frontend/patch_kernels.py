@@ -135,6 +135,8 @@ def track_rows(anchor, cur, ua, uv_init, jinv, usable, half, iterations, eps_px,
                 ss += iz * iz
                 bx += gx[k] * I[k]
                 by += gy[k] * I[k]
+            # Gauss-Newton on e = (I - m) - gain Tz, the patch's bias and gain fitted: the step is
+            # H^-1 sum(G e) / gain, with sum(G e) = sum(G I) - m sum(G) - gain sum(G Tz)
             gain = np.sqrt(ss / P) / t_std
             bx = (bx - m * sgx - gain * sgtx) / max(gain, 1e-9)
             by = (by - m * sgy - gain * sgty) / max(gain, 1e-9)
