@@ -166,6 +166,31 @@ def test_the_tracking_process_keeps_freed_memory_for_the_next_block():
     assert max(keep[1:]) < 100
 
 
+def test_the_tracking_process_releases_the_free_memory_its_heap_holds():
+    """release_freed_memory: the pages of a 200 MB block freed inside the kept heap (a block
+    after it holds the heap's top) stay resident until the free memory passes the slack, and go
+    back to the kernel then."""
+    script = (
+        "import ctypes, os\n"
+        "from forestslam.tracking_process import keep_freed_memory, release_freed_memory\n"
+        "libc = ctypes.CDLL('libc.so.6')\n"
+        "libc.malloc.restype = ctypes.c_void_p\n"
+        "libc.free.argtypes = [ctypes.c_void_p]\n"
+        "libc.memset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]\n"
+        "def rss():\n"
+        "    return int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') // 2**20\n"
+        "assert keep_freed_memory()\n"
+        "n = 200 * 2**20\n"
+        "big = libc.malloc(n); libc.memset(big, 1, n); top = libc.malloc(64); libc.free(big)\n"
+        "kept = rss(); above = release_freed_memory(256); still = rss(); released = release_freed_memory(128)\n"
+        "print(kept, above, still, released, rss())\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
+    kept, above, still, released, after = int(out[0]), out[1], int(out[2]), out[3], int(out[4])
+    assert (above, released) == ("False", "True")
+    assert abs(still - kept) < 20          # under the slack nothing is given back
+    assert kept - after > 150              # over it the freed block's pages are
+
+
 def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
     """A run killed outright (SIGKILL: no chance to say so) leaves no tracking process behind: it
     notices its parent is gone while it waits to hand over a frame."""
