@@ -42,6 +42,7 @@ from frontend.geometry import inv_T
 from forestslam import outputs
 from frontend.io import write_text_atomic
 from forestslam.record import FrameRecord, Record, RecordHeader, RecordWriter
+from forestslam.tracking_process import current_rss_mb
 from frontend.types import FrameResult, Keyframe, MapView, StereoCamera
 
 log = logging.getLogger("forestslam.pipeline")
@@ -662,14 +663,6 @@ def _map_range(cfg: Config, st: Stages, camera) -> float:
     return max(r)
 
 
-def _current_rss_mb() -> float:
-    """This process's resident memory now (Linux /proc; elsewhere its peak so far)."""
-    try:
-        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError, IndexError):
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None, record=None,
          tracking=None) -> dict[str, Any]:
     """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here)."""
@@ -698,7 +691,7 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
             seq.metadata.update(tracking.summary.sequence_metadata)
             # both processes at once: this one's memory now (it grows over the run) + the tracker's peak
             # (asked now: it matched for LoopClosing after its last frame)
-            state.tracking_rss_mb = _current_rss_mb() + tracking.matcher().peak_rss_mb()
+            state.tracking_rss_mb = current_rss_mb() + tracking.matcher().peak_rss_mb()
         else:
             from forestslam.tracking_process import track_frames
 

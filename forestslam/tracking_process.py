@@ -22,7 +22,7 @@ process, and on two cores that slowed both (4 % fewer frames/s with aliked+light
 memory allocator keeps what is freed (`keep_freed_memory`): ALIKED's feature maps (74 MB each
 at 480x300) were mapped from and returned to the kernel at every extraction, 60 000 page
 faults and 85 ms of kernel time an image. The heap it keeps fragments over a long run, so the
-free pages go back to the kernel when they pass RELEASE_SLACK_MB (`release_freed_memory`).
+free pages go back to the kernel whenever its memory has grown by RELEASE_SLACK_MB (`MemoryRelease`).
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ from typing import Any, Iterator
 log = logging.getLogger(__name__)
 
 QUEUE_FRAMES = 16        # results in flight: keyframes and map views carry both images (~1.5 MB at 480x300)
-RELEASE_EVERY = 100      # frames between looks at the heap's free memory: a look costs microseconds, a release 10-40 ms
-RELEASE_SLACK_MB = 256   # free heap memory kept: ALIKED's 74 MB feature maps fit, orb+bf's heap stays under 20 MB free
+RELEASE_EVERY = 25       # frames between looks at the resident memory (MemoryRelease): a look costs microseconds
+RELEASE_SLACK_MB = 256   # growth let be before a release: a few of ALIKED's 74 MB feature maps; orb+bf never grows that much
 
 
 @dataclass
@@ -104,14 +104,16 @@ class MapViewPicker:
 
 def track_frames(cfg, seq, tracker) -> Iterator[Tracked]:
     """Rectify (and degrade, for ablations) and track every frame of `seq`, in this process; pick
-    the map views (MapViewPicker); every RELEASE_EVERY frames, release_freed_memory."""
+    the map views (MapViewPicker); every RELEASE_EVERY frames, a look whether to release memory
+    (MemoryRelease)."""
     from frontend.degrade import apply_degradation
 
     calib = seq.calibration
     views = MapViewPicker(map_view_interval(cfg))
+    release = MemoryRelease(RELEASE_SLACK_MB)
     for i, frame in enumerate(seq, 1):
         if i % RELEASE_EVERY == 0:
-            release_freed_memory(RELEASE_SLACK_MB)
+            release()
         read_at = time.monotonic()
         t0 = time.perf_counter()
         frame = calib.rectify(apply_degradation(frame, cfg.degradation))
@@ -209,25 +211,24 @@ def _check_parent() -> None:
         raise _Stopped
 
 
-class _Mallinfo2(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                     "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-
 @functools.cache
 def _glibc():
-    """The C library where it is glibc (mallopt and malloc_trim; mallinfo2 from 2.33 on), else None."""
+    """The C library where it is glibc (mallopt, malloc_trim), else None."""
     if not sys.platform.startswith("linux"):
         return None
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     except OSError:
         return None
-    if not all(hasattr(libc, name) for name in ("mallopt", "malloc_trim")):
-        return None
-    if hasattr(libc, "mallinfo2"):
-        libc.mallinfo2.restype = _Mallinfo2
-    return libc
+    return libc if all(hasattr(libc, name) for name in ("mallopt", "malloc_trim")) else None
+
+
+def current_rss_mb() -> float:
+    """This process's resident memory now (Linux /proc; elsewhere its peak so far)."""
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def keep_freed_memory() -> bool:
@@ -241,16 +242,26 @@ def keep_freed_memory() -> bool:
     return bool(libc.mallopt(M_MMAP_MAX, 0)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
 
 
-def release_freed_memory(slack_mb: float) -> bool:
-    """Give the kernel back the free pages of glibc's heaps (malloc_trim) when they hold more than
-    `slack_mb`; True when it did. The heap that keep_freed_memory keeps fragments: ALIKED's
+class MemoryRelease:
+    """Call it now and then: once this process's resident memory has grown by `slack_mb` since it
+    was made or last released, the free pages of glibc's heaps go back to the kernel
+    (malloc_trim); True when they did. The heap that keep_freed_memory keeps fragments: ALIKED's
     feature maps leave holes that longer-lived blocks are put into, the next maps no longer fit,
     and the heap grows past them (on a 2000-frame loop 30 -> 760 MB free beside 300 MB in use)."""
-    libc = _glibc()
-    if libc is None or not hasattr(libc, "mallinfo2") or libc.mallinfo2().fordblks <= slack_mb * 2**20:
-        return False
-    libc.malloc_trim(0)
-    return True
+
+    def __init__(self, slack_mb: float) -> None:
+        self.slack_mb = slack_mb
+        self._libc = _glibc()
+        self._base = current_rss_mb()
+        self.releases = 0
+
+    def __call__(self) -> bool:
+        if self._libc is None or current_rss_mb() - self._base <= self.slack_mb:
+            return False
+        self._libc.malloc_trim(0)
+        self._base = current_rss_mb()
+        self.releases += 1
+        return True
 
 
 def _handed_sequence(sequences):

@@ -167,26 +167,25 @@ def test_the_tracking_process_keeps_freed_memory_for_the_next_block():
 
 
 def test_the_tracking_process_releases_the_free_memory_its_heap_holds():
-    """release_freed_memory: the pages of a 200 MB block freed inside the kept heap (a block
-    after it holds the heap's top) stay resident until the free memory passes the slack, and go
-    back to the kernel then."""
+    """MemoryRelease: the pages of a 200 MB block freed inside the kept heap (a block after it
+    holds the heap's top) stay resident while the process has grown less than the slack since the
+    release was made, and go back to the kernel once it has grown more."""
     script = (
-        "import ctypes, os\n"
-        "from forestslam.tracking_process import keep_freed_memory, release_freed_memory\n"
+        "import ctypes\n"
+        "from forestslam.tracking_process import MemoryRelease, current_rss_mb, keep_freed_memory\n"
         "libc = ctypes.CDLL('libc.so.6')\n"
         "libc.malloc.restype = ctypes.c_void_p\n"
         "libc.free.argtypes = [ctypes.c_void_p]\n"
         "libc.memset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]\n"
-        "def rss():\n"
-        "    return int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE') // 2**20\n"
         "assert keep_freed_memory()\n"
+        "above, below = MemoryRelease(256), MemoryRelease(128)\n"
         "n = 200 * 2**20\n"
         "big = libc.malloc(n); libc.memset(big, 1, n); top = libc.malloc(64); libc.free(big)\n"
-        "kept = rss(); above = release_freed_memory(256); still = rss(); released = release_freed_memory(128)\n"
-        "print(kept, above, still, released, rss())\n")
+        "kept = current_rss_mb(); a = above(); still = current_rss_mb(); b = below()\n"
+        "print(kept, a, still, b, current_rss_mb(), below())\n")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
-    kept, above, still, released, after = int(out[0]), out[1], int(out[2]), out[3], int(out[4])
-    assert (above, released) == ("False", "True")
+    kept, still, after = float(out[0]), float(out[2]), float(out[4])
+    assert (out[1], out[3], out[5]) == ("False", "True", "False")   # the second look: no growth since
     assert abs(still - kept) < 20          # under the slack nothing is given back
     assert kept - after > 150              # over it the freed block's pages are
 
