@@ -690,8 +690,10 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
             seq.stats.update(tracking.summary.sequence_stats)
             seq.metadata.update(tracking.summary.sequence_metadata)
             # both processes at once: this one's memory now (it grows over the run) + the tracker's peak
-            # (asked now: it matched for LoopClosing after its last frame)
+            # (asked now: it matched for LoopClosing after its last frame); then the tracker ends, so
+            # this process's peak after it is the run's
             state.tracking_rss_mb = current_rss_mb() + tracking.matcher().peak_rss_mb()
+            tracking.stop()
         else:
             from forestslam.tracking_process import track_frames
 

@@ -343,15 +343,22 @@ class TrackingProcess:
         return self
 
     def __exit__(self, exc_type, *exc) -> None:
-        if self._proc.is_alive() and exc_type is None:
-            self._requests.put(None)        # the matcher's server ends, then the process
-            self._proc.join(timeout=10)
+        if exc_type is None:
+            self.stop()
         # after an error (refused input, an interrupt) it is not waited for: it may still be loading
         if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=10)
         for q in (self._q, self._requests, self._replies, self._sequences):
             q.close()
+
+    def stop(self) -> None:
+        """End the tracking process once its last frame is in and LoopClosing needs no more matches:
+        its memory (torch, the networks, its heap: 1.3-1.5 GB on a 2000-frame loop) is given back
+        before this process's final optimisation, maps and evaluation."""
+        if self._proc.is_alive():
+            self._requests.put(None)        # the matcher's server ends, then the process
+            self._proc.join(timeout=10)
 
     def hand_over(self, seq) -> None:
         """Give the tracking process `seq`, the sequence this process opened (the bag's index and

@@ -115,12 +115,43 @@ def test_loop_closings_matches_come_from_the_tracking_process(tiny_bag, monkeypa
         assert tracking.matcher() is remote
         assert tracking.summary is not None
         assert remote.peak_rss_mb() >= rss_during > 100          # a peak, asked during and after tracking
+        tracking.stop()                                          # no more matches wanted: it ends now
+        assert not tracking._proc.is_alive()
+        with pytest.raises(RuntimeError, match="tracking process ended"):
+            remote.match(keyframes[0], keyframes[1])
     assert len(keyframes) >= 3 and len(during) > 50
     for got, (a, b) in ((during, (0, 1)), (after, (0, -1))):
         want = local.match(keyframes[a], keyframes[b])
         np.testing.assert_array_equal(got.idx0, want.idx0)
         np.testing.assert_array_equal(got.idx1, want.idx1)
         np.testing.assert_array_equal(got.confidence, want.confidence)
+
+
+def test_the_run_ends_the_tracking_process_before_its_final_stages(tiny_bag, tmp_path, monkeypatch):
+    """A concurrent run stops the tracking process once its last frame is in and LoopClosing has
+    matched (`TrackingProcess.stop`), so its memory is back before the final optimisation, maps
+    and evaluation: no tracking process is alive when they start."""
+    import multiprocessing as mp
+
+    from forestslam import pipeline
+    from forestslam.tracking_process import TrackingProcess
+
+    events = []
+    stop, finish = TrackingProcess.stop, pipeline._finish
+
+    def spy_stop(self):
+        events.append(("stop", self._proc.is_alive()))
+        stop(self)
+
+    def spy_finish(*args, **kwargs):
+        events.append(("finish", [p.name for p in mp.active_children()]))
+        return finish(*args, **kwargs)
+
+    monkeypatch.setattr(TrackingProcess, "stop", spy_stop)
+    monkeypatch.setattr(pipeline, "_finish", spy_finish)
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
+    run_sequence(cfg, tiny_bag, tmp_path / "out", progress=False)
+    assert events[:2] == [("stop", True), ("finish", [])]
 
 
 def test_the_tracking_process_tracks_the_sequence_handed_to_it(tiny_bag):
