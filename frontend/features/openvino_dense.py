@@ -86,8 +86,10 @@ class OpenVinoDenseMap:
         # the feature map leaves as B x H x W x C: a channels-last tensor, as the descriptor head wants
         ppp.output(0).model().set_layout(ov.Layout("NCHW"))
         ppp.output(0).tensor().set_layout(ov.Layout("NHWC"))
+        # f32 named: on CPUs with bf16 units (AVX512_BF16, AMX) OpenVINO computes in bf16 unless told,
+        # and the score map left torch's by up to 0.033 (keypoints moved, other matches)
         compiled = core.compile_model(ppp.build(), "CPU", {
-            "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": int(threads)})
+            "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": int(threads), "INFERENCE_PRECISION_HINT": "f32"})
         self._request = compiled.create_infer_request()
 
     def _convert(self, model, key: str, xml: Path) -> None:
