@@ -253,14 +253,14 @@ class MemoryRelease:
         self.slack_mb = slack_mb
         self._libc = _glibc()
         self._base = current_rss_mb()
-        self.releases = 0
 
     def __call__(self) -> bool:
-        if self._libc is None or current_rss_mb() - self._base <= self.slack_mb:
+        rss = current_rss_mb()
+        if self._libc is None or rss - self._base <= self.slack_mb:
             return False
         self._libc.malloc_trim(0)
         self._base = current_rss_mb()
-        self.releases += 1
+        log.debug("heap's free pages given back: %.0f -> %.0f MB", rss, self._base)
         return True
 
 
