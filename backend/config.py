@@ -36,6 +36,8 @@ class BackendConfig(BaseModel):
     odometry_factors: Literal["off", "blurred", "guard", "all"] = "blurred"
     odometry_information_scale: float = Field(0.25, gt=0)     # pose_information is about twice too confident
     local_ba_iterations: int = Field(10, ge=1)  # LM iterations per pass (a second pass follows outlier removal)
+    # "schur": GTSAM's LM step for step with the landmarks eliminated in numpy, the same result (docs)
+    local_ba_solver: Literal["schur", "gtsam"] = "schur"
     # LM stops below this relative error decrease; 1e-3 saves a third of local BA, blur cells' SLAM ATE +2 % (docs)
     local_ba_relative_tol: float = Field(1e-5, gt=0)
     # re-run LM after outlier removal only if a removed error exceeded this (px, not sigmas); 0 = always

@@ -5,6 +5,8 @@ one of those landmarks enters the graph held fixed (tight prior), and so does th
 After a robust (Huber) Levenberg-Marquardt pass, observations whose non-robust whitened error
 exceeds the chi-square threshold (or that fall behind the camera) are removed and, when gross
 outliers were among them, LM runs again without them. Landmark culling follows in `cull_landmarks`.
+GTSAM's LM is taken step for step by `backend.schur_ba` (the landmarks eliminated first, in numpy;
+the same results at about half the cost), except in a window that holds an odometry between factor.
 
 Dynamic landmarks (a swaying leaf, a moving shadow) are tested as a whole before that: a landmark
 seen by three or more keyframes whose summed whitened error over all its observations exceeds the
@@ -32,6 +34,7 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from backend.graph import L, X, Between, FactorModels, build_ba_problem, observation_chi2, run_lm
+from backend.schur_ba import ba_arrays, levenberg_marquardt
 from backend.tracks import Tracks
 
 log = logging.getLogger(__name__)
@@ -147,39 +150,37 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
     t0 = time.perf_counter()
     n_removed_total = 0
     lms = sorted(local_lms)
+    in_graph = variable | fixed
+    # Schur-complement LM (backend.schur_ba) unless an odometry between factor is in the window
+    schur = cfg.local_ba_solver == "schur" and not any(b.a in in_graph and b.b in in_graph for b in betweens)
     for pass_no in range(2):
-        prob = build_ba_problem(tracks, poses, models, variable_l, fixed_l, lms, betweens)
-        if pass_no == 0:
-            stats.n_observations = len(prob.obs)
         try:
-            result, e0, e1, iters = run_lm(prob.graph, prob.values, cfg.local_ba_iterations, cfg.local_ba_relative_tol)
+            obs, e0, e1, iters = (_optimise_schur if schur else _optimise_gtsam)(
+                tracks, poses, models, variable_l, fixed_l, lms, betweens)
         except RuntimeError as e:          # e.g. an indeterminant system: keep the estimates
             log.warning("local BA at keyframe %d failed (%s); estimates kept", stats.kf_id, e)
             stats.ok = False
             break
         if pass_no == 0:
+            stats.n_observations = len(obs)
             stats.error_before = e0
         stats.passes += 1
         stats.error_after = e1
         stats.iterations += iters
-        for k in variable_l:
-            poses[k] = result.atPose3(X(k)).matrix()
-        for lm in lms:
-            tracks.set_point_w(lm, result.atPoint3(L(lm)))
         # outlier observations: non-robust chi2 of every observation factor in the graph
         points = {lm: tracks.point_w(lm) for lm in lms}
-        chi2, stereo = observation_chi2(tracks, poses, points, prob.obs, models.camera, cfg.pixel_sigma,
+        chi2, stereo = observation_chi2(tracks, poses, points, obs, models.camera, cfg.pixel_sigma,
                                         models.right_sigma)
         dynamic = set()
         if cfg.dynamic_landmarks and pass_no == 0:
-            dynamic = set(dynamic_landmarks(prob.obs, chi2, stereo, cfg.dynamic_p_value))
+            dynamic = set(dynamic_landmarks(obs, chi2, stereo, cfg.dynamic_p_value))
             for lm in dynamic:
                 tracks.remove_landmark(lm)
             stats.n_dynamic += len(dynamic)
-        in_dynamic = np.array([lm in dynamic for lm, _ in prob.obs], bool)
+        in_dynamic = np.array([lm in dynamic for lm, _ in obs], bool)
         bad = np.where(stereo, chi2 > cfg.chi2_threshold, chi2 > cfg.chi2_threshold_mono) & ~in_dynamic
         for r in np.flatnonzero(bad):
-            lm, kf = prob.obs[r]
+            lm, kf = obs[r]
             tracks.remove_observation(lm, kf)
         n_removed_total += int(bad.sum())
         removed = bad | in_dynamic
@@ -191,6 +192,37 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
     # landmarks that were not optimised (seen once so far) move with their anchor keyframe
     move_with_anchor(tracks, [lm for lm in touched - local_lms if lm in tracks and tracks.n_obs(lm) > 0],
                      old_poses, poses)
+
+
+def _optimise_gtsam(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable: list[int],
+                    fixed: list[int], lms: list[int], betweens: list[Between]
+                    ) -> tuple[list[tuple[int, int]], float, float, int]:
+    """One LM pass on the GTSAM graph; poses and landmarks are updated in place. Returns the
+    (landmark, kf id) of each observation factor, the errors before and after, and the iterations."""
+    cfg = models.cfg
+    prob = build_ba_problem(tracks, poses, models, variable, fixed, lms, betweens)
+    result, e0, e1, iters = run_lm(prob.graph, prob.values, cfg.local_ba_iterations, cfg.local_ba_relative_tol)
+    for k in variable:
+        poses[k] = result.atPose3(X(k)).matrix()
+    for lm in lms:
+        tracks.set_point_w(lm, result.atPoint3(L(lm)))
+    return prob.obs, e0, e1, iters
+
+
+def _optimise_schur(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable: list[int],
+                    fixed: list[int], lms: list[int], betweens: list[Between]
+                    ) -> tuple[list[tuple[int, int]], float, float, int]:
+    """The same pass as `_optimise_gtsam` (its factors hold no between factor) with the
+    Schur-complement solver."""
+    cfg = models.cfg
+    arrays, obs = ba_arrays(tracks, poses, models, variable, fixed, lms)
+    T, P, e0, e1, iters = levenberg_marquardt(arrays, models.camera, cfg.huber_k, cfg.local_ba_iterations,
+                                              cfg.local_ba_relative_tol)
+    for i, k in enumerate(variable):
+        poses[k] = T[i]
+    for lm, p in zip(lms, P):
+        tracks.set_point_w(lm, p)
+    return obs, e0, e1, iters
 
 
 def cull_landmarks(tracks: Tracks, candidates, newest_kf: int) -> int:

@@ -1,8 +1,9 @@
 """Benchmark of the back end on a long synthetic run: per-keyframe local-BA time (first vs last 100
 keyframes, to see that the cost does not grow with the map) and accuracy, for the LM-on-window
-Backend and, for comparison, iSAM2 over the whole map with the same observations.
+Backend (its Schur-complement solver, and GTSAM's own elimination for comparison) and iSAM2 over
+the whole map with the same observations.
 
-    .venv/bin/python tools/bench_backend.py --keyframes 300 [--solvers lm,isam2] [--threads 1]
+    .venv/bin/python tools/bench_backend.py --keyframes 300 [--solvers lm,lm-gtsam,isam2] [--threads 1]
 """
 
 from __future__ import annotations
@@ -83,7 +84,8 @@ def main() -> None:
     ap.add_argument("--new-per-kf", type=int, default=25, help="fresh landmarks per keyframe")
     ap.add_argument("--noise", type=float, default=0.5, help="pixel noise (sigma)")
     ap.add_argument("--window", type=int, default=10)
-    ap.add_argument("--solvers", default="lm", help="comma list of lm (Backend, LM on the window), "
+    ap.add_argument("--solvers", default="lm", help="comma list of lm (Backend, LM on the window), lm-gtsam "
+                    "(the same with GTSAM's LM solving each step), "
                     "isam2 (iSAM2 over the whole map, Dogleg), isam2-gn (iSAM2, Gauss-Newton)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
@@ -106,9 +108,11 @@ def main() -> None:
     print(f"  odometry: position error m: mean {odo.mean():.4f} max {odo.max():.4f}")
     cfg = BackendConfig(window_size=args.window, pixel_sigma=max(args.noise, 0.1))
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
-    if "lm" in solvers:
-        be, times, err = run_backend(seq, cfg)
-        _summary("LM window", times, err)
+    for name in ("lm", "lm-gtsam"):
+        if name not in solvers:
+            continue
+        be, times, err = run_backend(seq, cfg.model_copy(update={"local_ba_solver": "schur" if name == "lm" else "gtsam"}))
+        _summary("LM window" if name == "lm" else "LM GTSAM", times, err)
         m = be.metrics()
         print(f"            landmarks {m['landmarks']}, observations {m['observations']}, removed outliers "
               f"{m['removed_outliers']}, culled {m['culled_landmarks']}, odometry betweens "
