@@ -9,8 +9,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 import traceback
+
+# Set before numpy loads OpenBLAS: the run's process shares the cores with the tracking process, and
+# BLAS threads of its own (the local BA's products) wait on a busy core (docs/experiments.md)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # module name in forestslam.commands, in the order `--help` lists them
 COMMANDS = ["synth", "run", "replay", "eval", "compare", "peer", "map_eval", "match_eval", "ablate", "leaderboard", "calib", "weights", "demo", "info"]
