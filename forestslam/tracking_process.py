@@ -32,11 +32,13 @@ import ctypes.util
 import functools
 import logging
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import pickle
 import queue
 import resource
 import sys
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -189,26 +191,28 @@ class _MatchServer:
                 q.put(item, timeout=0.02)
                 return
             except queue.Full:
-                _check_parent()
+                continue
 
     def serve_until_stopped(self) -> None:
         """Answer requests until the run's process says it is done (None)."""
-        while True:
-            try:
-                msg = self.requests.get(timeout=1.0)
-            except queue.Empty:
-                _check_parent()
-                continue
-            if msg is None:
-                return
+        while (msg := self.requests.get()) is not None:
             self._answer(msg)
 
 
-def _check_parent() -> None:
-    """Stop when the run's process is gone (killed: it could not say so)."""
+def _end_with_parent() -> None:
+    """End this process as soon as the run's process is gone (killed: it could not say so),
+    wherever its main thread is: waiting to hand over a frame, or blocked reading a message the
+    run's process did not finish writing (this process holds the pipe's writing end too, so the
+    read never ends)."""
     parent = mp.parent_process()
-    if parent is not None and not parent.is_alive():
-        raise _Stopped
+    if parent is None:
+        return
+
+    def watch() -> None:
+        mp.connection.wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="forest-slam-parent-watch", daemon=True).start()
 
 
 @functools.cache
@@ -265,19 +269,14 @@ class MemoryRelease:
 
 
 def _handed_sequence(sequences):
-    """The sequence the run's process opened (None: open it here), waited for while the run's
-    process is alive."""
-    while True:
-        try:
-            pickled = sequences.get(timeout=1.0)
-        except queue.Empty:
-            _check_parent()
-            continue
-        return None if pickled is None else pickle.loads(pickled)
+    """The sequence the run's process opened (None: open it here)."""
+    pickled = sequences.get()
+    return None if pickled is None else pickle.loads(pickled)
 
 
 def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, requests, replies,
             sequences) -> None:
+    _end_with_parent()
     keep_freed_memory()
     root = logging.getLogger()
     root.handlers[:] = [_ToQueue(q)]

@@ -258,6 +258,44 @@ def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
     pytest.fail(f"the tracking process {child} outlived its killed run by 60 s")
 
 
+def test_the_tracking_process_ends_when_the_run_is_killed_mid_message(tiny_bag, tmp_path):
+    """A run killed while it sends the tracking process a request (half a message in the pipe, the
+    tracker blocked reading the rest, which never comes) leaves no tracking process behind."""
+    import signal
+    import time
+
+    script = tmp_path / "killed.py"
+    script.write_text(
+        "import os, signal, struct, sys\n"
+        "from forestslam.config import load_config\n"
+        "from forestslam.paths import config_path\n"
+        "from forestslam.datasets.sequence import open_sequence\n"
+        "from forestslam.tracking_process import TrackingProcess\n"
+        "if __name__ == '__main__':\n"
+        "    cfg = load_config(config_path('synthetic.yaml'), ['features.name=orb+bf'])\n"
+        "    bag = sys.argv[1]\n"
+        "    tp = TrackingProcess(cfg, bag, open_sequence(bag, cfg.dataset).calibration).__enter__()\n"
+        "    next(iter(tp))\n"                   # it tracks and answers requests between frames
+        "    os.write(tp._requests._writer.fileno(), struct.pack('!i', 1 << 20) + bytes(1000))\n"
+        "    open(sys.argv[2], 'w').write(str(tp._proc.pid))\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n")
+    pid_file, log_file = tmp_path / "child.pid", tmp_path / "killed.log"
+    with open(log_file, "w") as log:
+        res = subprocess.run([sys.executable, str(script), str(tiny_bag), str(pid_file)], stdout=log, stderr=log,
+                             timeout=300)
+    assert res.returncode == -signal.SIGKILL, log_file.read_text()
+    child = int(pid_file.read_text())
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.5)
+    os.kill(child, signal.SIGKILL)
+    pytest.fail(f"the tracking process {child} outlived its killed run by 60 s")
+
+
 def test_local_ba_is_written_per_keyframe(run):
     out, metrics = run
     lines = (out / "local_ba.csv").read_text().splitlines()
