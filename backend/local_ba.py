@@ -6,7 +6,7 @@ After a robust (Huber) Levenberg-Marquardt pass, observations whose non-robust w
 exceeds the chi-square threshold (or that fall behind the camera) are removed and, when gross
 outliers were among them, LM runs again without them. Landmark culling follows in `cull_landmarks`.
 GTSAM's LM is taken step for step by `backend.schur_ba` (the landmarks eliminated first, in numpy;
-the same results at about half the cost), except in a window that holds an odometry between factor.
+the same results at about half the cost).
 
 Dynamic landmarks (a swaying leaf, a moving shadow) are tested as a whole before that: a landmark
 seen by three or more keyframes whose summed whitened error over all its observations exceeds the
@@ -150,12 +150,10 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
     t0 = time.perf_counter()
     n_removed_total = 0
     lms = sorted(local_lms)
-    in_graph = variable | fixed
-    # Schur-complement LM (backend.schur_ba) unless an odometry between factor is in the window
-    schur = cfg.local_ba_solver == "schur" and not any(b.a in in_graph and b.b in in_graph for b in betweens)
+    optimise = _optimise_schur if cfg.local_ba_solver == "schur" else _optimise_gtsam
     for pass_no in range(2):
         try:
-            obs, e0, e1, iters = (_optimise_schur if schur else _optimise_gtsam)(
+            obs, e0, e1, iters = optimise(
                 tracks, poses, models, variable_l, fixed_l, lms, betweens)
         except RuntimeError as e:          # e.g. an indeterminant system: keep the estimates
             log.warning("local BA at keyframe %d failed (%s); estimates kept", stats.kf_id, e)
@@ -212,10 +210,9 @@ def _optimise_gtsam(tracks: Tracks, poses: dict[int, np.ndarray], models: Factor
 def _optimise_schur(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable: list[int],
                     fixed: list[int], lms: list[int], betweens: list[Between]
                     ) -> tuple[list[tuple[int, int]], float, float, int]:
-    """The same pass as `_optimise_gtsam` (its factors hold no between factor) with the
-    Schur-complement solver."""
+    """The same pass as `_optimise_gtsam` with the Schur-complement solver."""
     cfg = models.cfg
-    arrays, obs = ba_arrays(tracks, poses, models, variable, fixed, lms)
+    arrays, obs = ba_arrays(tracks, poses, models, variable, fixed, lms, betweens)
     T, P, e0, e1, iters = levenberg_marquardt(arrays, models.camera, cfg.huber_k, cfg.local_ba_iterations,
                                               cfg.local_ba_relative_tol)
     for i, k in enumerate(variable):

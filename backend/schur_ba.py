@@ -1,6 +1,6 @@
 """The local bundle adjustment's solver: GTSAM's Levenberg-Marquardt, step for step, on the
 stereo / monocular observation factors of `backend.graph`, with the landmarks eliminated first
-(the Schur complement) and every factor evaluated at once in numpy.
+(the Schur complement) and every observation factor evaluated at once in numpy.
 
 A local BA window is a few poses and about a thousand landmarks. GTSAM eliminates that graph
 with its general multifrontal Cholesky, building and factoring a clique per landmark in every
@@ -9,22 +9,23 @@ system (6 per optimised keyframe) is solved densely: the same steps at a fractio
 (tools/bench_backend.py). The algorithm is GTSAM's own (LevenbergMarquardtOptimizer with its
 default parameters): lambda from 1e-5, x10 / /10, a step accepted when its model fidelity exceeds
 1e-3, GTSAM's stopping rules, the Huber kernel re-weighting each factor's whitened block, a point
-at or behind a camera giving the constant error 2 fx with zero Jacobians, a held keyframe being a
-variable under a tight prior (PriorFactorPose3), a step refused as indeterminant where a
-landmark's block fails GTSAM's pivot test. The results agree with GTSAM's to rounding
-(tests/test_schur_ba.py); GTSAM's pivot test on the poses' clique is not repeated (its order of
-the poses is COLAMD's), so the two can part where that test refuses a step. Pose3's retraction
-and logarithm are GTSAM's own.
+at or behind a camera giving the constant error 2 fx with zero Jacobians, a step refused as
+indeterminant where a landmark's block fails GTSAM's pivot test. The few factors between poses
+alone (the priors that hold keyframes, odometry between factors) are GTSAM's own factors,
+evaluated and linearised by GTSAM, and Pose3's retraction is GTSAM's. The results agree with
+GTSAM's to rounding (tests/test_schur_ba.py); GTSAM's pivot test on the poses' clique is not
+repeated (its order of the poses is COLAMD's), so the two can part where that test refuses a step.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
-from backend.graph import FactorModels
+from backend.graph import X, Between, FactorModels
 from backend.tracks import Tracks
 from frontend.types import StereoCamera
 
@@ -36,8 +37,8 @@ class BAArrays:
     """A bundle-adjustment problem as arrays. Observation rows are grouped by landmark."""
 
     T_w_c: np.ndarray        # (K, 4, 4) poses of every keyframe in the problem
-    variable: np.ndarray     # (K,) bool: optimised; the others are held by a prior at their pose
-    prior_sigma: float       # the prior's sigma (rad, m)
+    keys: list[int]          # (K,) their GTSAM keys
+    pose_factors: list       # GTSAM factors on poses alone: priors holding keyframes, between factors
     points_w: np.ndarray     # (N, 3)
     kf: np.ndarray           # (M,) row's pose (index into T_w_c)
     lm: np.ndarray           # (M,) row's landmark (index into points_w), non-decreasing
@@ -46,10 +47,15 @@ class BAArrays:
 
 
 def ba_arrays(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable_kfs: list[int],
-              fixed_kfs: list[int], landmarks: list[int]) -> tuple[BAArrays, list[tuple[int, int]]]:
-    """The observation factors `build_ba_problem` would make of `landmarks` (the same rows, in its
-    order, with the same sigmas), as arrays; and the (landmark, kf id) of each row."""
+              fixed_kfs: list[int], landmarks: list[int], betweens: Iterable[Between] = ()
+              ) -> tuple[BAArrays, list[tuple[int, int]]]:
+    """The problem `build_ba_problem` would make: its observation factors of `landmarks` as arrays
+    (the same rows, in its order, with the same sigmas), its priors holding `fixed_kfs` and its
+    between factors; and the (landmark, kf id) of each observation row."""
     kfs = list(variable_kfs) + list(fixed_kfs)
+    in_graph = set(kfs)
+    pose_factors = [gtsam.PriorFactorPose3(X(k), gtsam.Pose3(poses[k]), models.fixed) for k in fixed_kfs]
+    pose_factors += [b.factor() for b in betweens if b.a in in_graph and b.b in in_graph]
     k_index = {k: i for i, k in enumerate(kfs)}
     use_mono = models.cfg.use_mono_observations
     sigma = models.cfg.pixel_sigma
@@ -64,29 +70,50 @@ def ba_arrays(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels
     a = np.array(rows, float).reshape(-1, 4)
     sig = np.full((len(a), 3), sigma)
     sig[:, 1] = a[:, 3]
-    arrays = BAArrays(T_w_c=np.stack([poses[k] for k in kfs]).reshape(-1, 4, 4),
-                      variable=np.arange(len(kfs)) < len(variable_kfs),
+    arrays = BAArrays(T_w_c=np.stack([poses[k] for k in kfs]).reshape(-1, 4, 4), keys=[X(k) for k in kfs],
+                      pose_factors=pose_factors,
                       points_w=np.array([tracks.point_w(lm) for lm in landmarks], float).reshape(-1, 3),
                       kf=np.fromiter((k_index[kf] for _, kf in obs), np.intp, len(obs)),
-                      lm=np.array(lm_rows, np.intp), meas=a[:, :3].copy(), sigma=sig,
-                      prior_sigma=models.cfg.fixed_sigma)
+                      lm=np.array(lm_rows, np.intp), meas=a[:, :3].copy(), sigma=sig)
     return arrays, obs
 
 
 class _Linearization:
-    """Whitened, Huber-reweighted Jacobian blocks of every observation, and the held poses' prior
-    blocks, at one estimate: the system A dx = b."""
+    """Whitened, Huber-reweighted Jacobian blocks of every observation, and the pose factors'
+    rows over all poses, at one estimate: the system A dx = b."""
 
-    def __init__(self, A_pose: np.ndarray, A_lm: np.ndarray, b: np.ndarray, A_prior: np.ndarray,
-                 b_prior: np.ndarray) -> None:
+    def __init__(self, A_pose: np.ndarray, A_lm: np.ndarray, b: np.ndarray, A_pf: np.ndarray,
+                 b_pf: np.ndarray) -> None:
         self.A_pose, self.A_lm, self.b = A_pose, A_lm, b                # (M,3,6), (M,3,3), (M,3)
-        self.A_prior, self.b_prior = A_prior, b_prior                    # (F,6,6), (F,6)
+        self.A_pf, self.b_pf = A_pf, b_pf                                # (D, 6K), (D,)
 
 
-def _evaluate(p: BAArrays, T: np.ndarray, P: np.ndarray, priors: np.ndarray, cam: StereoCamera,
-              huber_k: float, jacobians: bool) -> tuple[float, _Linearization | None]:
-    """The graph's error (GTSAM's: each observation factor's Huber loss of its whitened error,
-    each prior's half squared whitened error) and, with `jacobians`, its linearization."""
+def _pose_factors(p: BAArrays, T: np.ndarray, jacobians: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """The pose factors' error and (with `jacobians`) GTSAM's linearisation of them, stacked as
+    rows over the 6K pose columns."""
+    values = gtsam.Values()
+    for key, T_k in zip(p.keys, T):
+        values.insert(key, gtsam.Pose3(T_k))
+    error = float(sum(f.error(values) for f in p.pose_factors))
+    if not jacobians or not p.pose_factors:
+        return error, np.zeros((0, 6 * len(T))), np.zeros(0)
+    column = {key: 6 * i for i, key in enumerate(p.keys)}
+    rows_A, rows_b = [], []
+    for f in p.pose_factors:
+        jf = f.linearize(values)
+        A, b = jf.jacobian()
+        full = np.zeros((len(b), 6 * len(T)))
+        for n, key in enumerate(jf.keys()):
+            full[:, column[key]:column[key] + 6] = A[:, 6 * n:6 * n + 6]
+        rows_A.append(full)
+        rows_b.append(b)
+    return error, np.concatenate(rows_A), np.concatenate(rows_b)
+
+
+def _evaluate(p: BAArrays, T: np.ndarray, P: np.ndarray, cam: StereoCamera, huber_k: float,
+              jacobians: bool) -> tuple[float, _Linearization | None]:
+    """The graph's error (GTSAM's: each observation factor's Huber loss of its whitened error, and
+    the pose factors' own) and, with `jacobians`, its linearization."""
     R, t = T[p.kf, :3, :3], T[p.kf, :3, 3]
     pc = np.einsum("mji,mj->mi", R, P[p.lm] - t)          # R^T (p_w - t)
     x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
@@ -100,11 +127,8 @@ def _evaluate(p: BAArrays, T: np.ndarray, P: np.ndarray, priors: np.ndarray, cam
     r[~front & mono, 1] = 0.0
     e = r / p.sigma
     d = np.sqrt(np.einsum("mi,mi->m", e, e))
-    held = np.flatnonzero(~p.variable)
-    log = np.array([gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.solve(priors[f], T[k])))
-                    for f, k in enumerate(held)]).reshape(-1, 6) / p.prior_sigma
-    error = float(np.sum(np.where(d <= huber_k, 0.5 * d * d, huber_k * (d - 0.5 * huber_k)))
-                  + 0.5 * np.sum(log * log))
+    pf_error, A_pf, b_pf = _pose_factors(p, T, jacobians)
+    error = float(np.sum(np.where(d <= huber_k, 0.5 * d * d, huber_k * (d - 0.5 * huber_k)))) + pf_error
     if not jacobians:
         return error, None
     sw = np.sqrt(np.where(d <= huber_k, 1.0, huber_k / np.maximum(d, 1e-300)))
@@ -122,9 +146,7 @@ def _evaluate(p: BAArrays, T: np.ndarray, P: np.ndarray, priors: np.ndarray, cam
     dpc[:, 1, 0], dpc[:, 1, 2] = z, -x
     dpc[:, 2, 0], dpc[:, 2, 1] = -y, x
     dpc[:, 0, 3] = dpc[:, 1, 4] = dpc[:, 2, 5] = -1.0
-    A_prior = np.array([gtsam.Pose3.LogmapDerivative(v * p.prior_sigma) for v in log]).reshape(-1, 6, 6)
-    return error, _Linearization(Jp @ dpc, Jp @ R.transpose(0, 2, 1), -sw[:, None] * e,
-                                 A_prior / p.prior_sigma, -log)
+    return error, _Linearization(Jp @ dpc, Jp @ R.transpose(0, 2, 1), -sw[:, None] * e, A_pf, b_pf)
 
 
 def _inv3(H: np.ndarray) -> np.ndarray:
@@ -155,7 +177,7 @@ class _Structure:
     """What stays the same over one optimisation: each landmark's first row, and the rows of each pose."""
 
     def __init__(self, p: BAArrays) -> None:
-        self.starts = np.flatnonzero(np.r_[True, np.diff(p.lm) != 0])
+        self.starts = np.flatnonzero(np.r_[True, np.diff(p.lm) != 0]) if len(p.lm) else np.zeros(0, np.intp)
         if len(self.starts) != len(p.points_w) or not np.all(p.lm[self.starts] == np.arange(len(self.starts))):
             raise ValueError("every landmark needs observations, and the rows must be grouped by landmark")
         order = np.argsort(p.kf, kind="stable")
@@ -187,11 +209,9 @@ def _solve(p: BAArrays, lin: _Linearization, lam: float, st: _Structure) -> tupl
         A = lin.A_pose[rows].reshape(-1, 6)
         S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += A.T @ A
         gp[k] = A.T @ lin.b[rows].reshape(-1)
-    for f, k in enumerate(np.flatnonzero(~p.variable)):
-        S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += lin.A_prior[f].T @ lin.A_prior[f]
-        gp[k] += lin.A_prior[f].T @ lin.b_prior[f]
+    S += lin.A_pf.T @ lin.A_pf
     S[np.diag_indices(6 * K)] += lam
-    rhs = gp.reshape(-1) - V.T @ gl.reshape(-1)
+    rhs = gp.reshape(-1) + lin.A_pf.T @ lin.b_pf - V.T @ gl.reshape(-1)
     try:
         Lc = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
@@ -204,8 +224,8 @@ def _solve(p: BAArrays, lin: _Linearization, lam: float, st: _Structure) -> tupl
 def _linear_error(p: BAArrays, lin: _Linearization, dp: np.ndarray, dl: np.ndarray) -> float:
     """0.5 |A dx - b|^2 of the undamped linearization."""
     r = np.einsum("mij,mj->mi", lin.A_lm, dl[p.lm]) + np.einsum("mij,mj->mi", lin.A_pose, dp[p.kf]) - lin.b
-    rp = np.einsum("fij,fj->fi", lin.A_prior, dp[~p.variable]) - lin.b_prior
-    return 0.5 * float(np.einsum("mi,mi->", r, r) + np.einsum("fi,fi->", rp, rp))
+    r_pf = lin.A_pf @ dp.reshape(-1) - lin.b_pf
+    return 0.5 * float(np.einsum("mi,mi->", r, r) + r_pf @ r_pf)
 
 
 def _retract(T: np.ndarray, P: np.ndarray, dp: np.ndarray, dl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -219,20 +239,15 @@ def levenberg_marquardt(p: BAArrays, cam: StereoCamera, huber_k: float, max_iter
     """(poses (K,4,4), points (N,3), error before, error after, iterations): GTSAM's
     LevenbergMarquardtOptimizer on this problem, iterations counting the accepted steps."""
     T, P = p.T_w_c.copy(), p.points_w.copy()
-    if not len(p.lm):                                       # no observation: nothing moves (GTSAM: indeterminant)
-        if len(P):
-            raise ValueError("every landmark needs observations")
-        return T, P, 0.0, 0.0, 0
     st = _Structure(p)
-    priors = p.T_w_c[~p.variable].copy()
-    error = e0 = _evaluate(p, T, P, priors, cam, huber_k, False)[0]
+    error = e0 = _evaluate(p, T, P, cam, huber_k, False)[0]
     lam, iterations = LAMBDA_INITIAL, 0
     if error <= 0.0 or max_iterations <= 0:
         return T, P, e0, error, 0
     while True:
         current = error
-        _, lin = _evaluate(p, T, P, priors, cam, huber_k, True)
-        old_linear = 0.5 * float(np.einsum("mi,mi->", lin.b, lin.b) + np.einsum("fi,fi->", lin.b_prior, lin.b_prior))
+        _, lin = _evaluate(p, T, P, cam, huber_k, True)
+        old_linear = 0.5 * float(np.einsum("mi,mi->", lin.b, lin.b) + lin.b_pf @ lin.b_pf)
         while True:                                         # GTSAM's tryLambda
             success = stop = False
             solved = _solve(p, lin, lam, st)
@@ -241,7 +256,7 @@ def levenberg_marquardt(p: BAArrays, cam: StereoCamera, huber_k: float, max_iter
                 linear_change = old_linear - _linear_error(p, lin, dp, dl)
                 if linear_change >= 0:
                     T2, P2 = _retract(T, P, dp, dl)
-                    new_error = _evaluate(p, T2, P2, priors, cam, huber_k, False)[0]
+                    new_error = _evaluate(p, T2, P2, cam, huber_k, False)[0]
                     change = error - new_error
                     if linear_change > np.finfo(float).eps * old_linear:
                         success = change / linear_change > MIN_MODEL_FIDELITY

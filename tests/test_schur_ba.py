@@ -6,7 +6,7 @@ import pytest
 import backend.local_ba as local_ba
 from backend import Backend
 from backend.config import BackendConfig
-from backend.graph import FactorModels, build_ba_problem, run_lm
+from backend.graph import Between, FactorModels, build_ba_problem, run_lm
 from backend.schur_ba import ba_arrays, levenberg_marquardt
 from backend.tracks import Observation, Tracks
 from forestslam.testing.backend_scenes import default_camera, forward_trajectory, landmarks_ahead, make_sequence, perturb
@@ -17,7 +17,8 @@ CAM = default_camera()
 
 def _window(seed: int, n_kf: int = 6, n_lm: int = 200):
     """Tracks seen by `n_kf` keyframes (pixel noise, a fifth monocular, a few gross outliers, one
-    landmark starting behind the first camera), perturbed poses; keyframe 0 held, 2 blurred."""
+    landmark starting behind the first camera), perturbed poses; keyframe 0 held, 2 blurred; an
+    odometry between factor and a robust loop factor."""
     rng = np.random.default_rng(seed)
     poses = forward_trajectory(n_kf)
     pts = landmarks_ahead(poses[-1], CAM, n_lm, rng, depth_m=(4.0, 12.0))
@@ -40,16 +41,20 @@ def _window(seed: int, n_kf: int = 6, n_lm: int = 200):
     est = {k: (T if k == 0 else perturb(T, rng, 0.03, 0.5)) for k, T in enumerate(poses)}
     models = FactorModels(BackendConfig(), CAM)
     models.set_keyframe_blur(2, 10.0)
-    return tracks, est, models, list(range(1, n_kf)), [0], lms
+    betweens = [Between(2, 3, perturb(inv_T(poses[2]) @ poses[3], rng, 0.01, 0.2), models.odometry),
+                Between(0, 4, perturb(inv_T(poses[0]) @ poses[4], rng, 0.05, 1.0),
+                        models.loop_noise(models.loop_sigmas))]          # a robust (Cauchy) one
+    return tracks, est, models, list(range(1, n_kf)), [0], lms, betweens
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_schur_solver_takes_gtsams_steps(seed):
-    tracks, est, models, variable, fixed, lms = _window(seed)
+    tracks, est, models, variable, fixed, lms, betweens = _window(seed)
     cfg = models.cfg
-    prob = build_ba_problem(tracks, est, models, variable, fixed, lms)
+    prob = build_ba_problem(tracks, est, models, variable, fixed, lms, betweens)
     result, e0, e1, iters = run_lm(prob.graph, prob.values, cfg.local_ba_iterations, cfg.local_ba_relative_tol)
-    arrays, obs = ba_arrays(tracks, est, models, variable, fixed, lms)
+    arrays, obs = ba_arrays(tracks, est, models, variable, fixed, lms, betweens)
+    assert len(arrays.pose_factors) == 3                               # the held keyframe's prior, both betweens
     T, P, f0, f1, n = levenberg_marquardt(arrays, CAM, cfg.huber_k, cfg.local_ba_iterations, cfg.local_ba_relative_tol)
     assert obs == prob.obs
     assert arrays.sigma[:, 1].max() > cfg.pixel_sigma                 # the blurred keyframe's uR sigma is in
@@ -62,7 +67,7 @@ def test_the_schur_solver_takes_gtsams_steps(seed):
 
 
 def test_the_schur_solver_refuses_rows_not_grouped_by_landmark():
-    tracks, est, models, variable, fixed, lms = _window(0, n_lm=20)
+    tracks, est, models, variable, fixed, lms, _ = _window(0, n_lm=20)
     arrays, _ = ba_arrays(tracks, est, models, variable, fixed, lms)
     arrays.lm = arrays.lm[::-1].copy()
     with pytest.raises(ValueError, match="grouped by landmark"):
@@ -70,7 +75,7 @@ def test_the_schur_solver_refuses_rows_not_grouped_by_landmark():
 
 
 def test_a_window_without_observations_is_left_as_it_is():
-    tracks, est, models, variable, fixed, _ = _window(0, n_lm=5)
+    tracks, est, models, variable, fixed, _, _ = _window(0, n_lm=5)
     arrays, obs = ba_arrays(tracks, est, models, variable, fixed, [])
     T, P, e0, e1, n = levenberg_marquardt(arrays, CAM, models.cfg.huber_k, 10, 1e-5)
     assert obs == [] and P.shape == (0, 3) and n == 0 and e0 == e1 == 0.0
@@ -93,19 +98,18 @@ def test_local_ba_gives_the_same_keyframes_with_either_solver():
     assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
 
 
-def test_a_window_with_an_odometry_between_factor_is_left_to_gtsam(monkeypatch):
-    """Between factors are not in the Schur solver's factors: their windows go to GTSAM's LM."""
+def test_windows_with_an_odometry_between_factor_take_gtsams_steps_too():
     rng = np.random.default_rng(3)
     poses = forward_trajectory(10)
     pts = landmarks_ahead(poses[0], CAM, 300, rng)
-    seq = make_sequence(poses, pts, CAM, rng)
+    fe = [poses[0]] + [perturb(T, rng, 0.03, 0.5) for T in poses[1:]]
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.3)
     seq.keyframes[5].matches_prev = None           # association lost: keyframe 5 shares no landmark
-    used = []
-    for name in ("_optimise_schur", "_optimise_gtsam"):
-        orig = getattr(local_ba, name)
-        monkeypatch.setattr(local_ba, name, lambda *a, _o=orig, _n=name: used.append(_n) or _o(*a))
-    be = Backend(BackendConfig(), CAM)
-    for kf in seq.keyframes:
-        be.add_keyframe(kf)
-    assert be.metrics()["odometry_between_factors"] >= 1
-    assert "_optimise_schur" in used and "_optimise_gtsam" in used
+    runs = {}
+    for solver in ("gtsam", "schur"):
+        be = Backend(BackendConfig(local_ba_solver=solver), CAM)
+        stats = [be.add_keyframe(kf) for kf in seq.keyframes]
+        runs[solver] = be.keyframe_poses(), [(s.iterations, s.n_removed, s.between_added) for s in stats]
+    (pa, sa), (pb, sb) = runs["gtsam"], runs["schur"]
+    assert sa == sb and sum(b for _, _, b in sa) >= 1
+    assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
