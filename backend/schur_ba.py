@@ -27,6 +27,7 @@ import numpy as np
 
 from backend.graph import X, Between, FactorModels
 from backend.tracks import Tracks
+from frontend.geometry import project_stereo
 from frontend.types import StereoCamera
 
 LAMBDA_INITIAL, LAMBDA_FACTOR, LAMBDA_MAX, MIN_MODEL_FIDELITY = 1e-5, 10.0, 1e5, 1e-3   # GTSAM's defaults
@@ -120,9 +121,8 @@ def _evaluate(p: BAArrays, T: np.ndarray, P: np.ndarray, cam: StereoCamera, hube
     front = z > 0
     zi = np.where(front, 1.0 / np.where(front, z, 1.0), 0.0)
     mono = np.isnan(p.meas[:, 1])
-    r = np.stack([cam.fx * x * zi + cam.cx - p.meas[:, 0],
-                  np.where(mono, 0.0, cam.fx * (x - cam.baseline) * zi + cam.cx - p.meas[:, 1]),
-                  cam.fy * y * zi + cam.cy - p.meas[:, 2]], axis=1)
+    uL, v, uR = project_stereo(cam, pc)
+    r = np.stack([uL - p.meas[:, 0], np.where(mono, 0.0, uR - p.meas[:, 1]), v - p.meas[:, 2]], axis=1)
     r[~front] = 2.0 * cam.fx                               # GTSAM's error behind the camera
     r[~front & mono, 1] = 0.0
     e = r / p.sigma

@@ -221,15 +221,15 @@ def test_the_tracking_process_releases_the_free_memory_its_heap_holds():
     assert kept - after > 150              # over it the freed block's pages are
 
 
-def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
-    """A run killed outright (SIGKILL: no chance to say so) leaves no tracking process behind: it
-    notices its parent is gone while it waits to hand over a frame."""
+def _killed_run_leaves_no_tracker(tiny_bag, tmp_path, before_kill: str) -> None:
+    """Start a tracking process on `tiny_bag` from a script, take one frame, run `before_kill`
+    (script lines), SIGKILL the script; the tracking process must be gone within 60 s."""
     import signal
     import time
 
     script = tmp_path / "killed.py"
     script.write_text(
-        "import os, signal, sys\n"
+        "import os, signal, struct, sys\n"
         "from forestslam.config import load_config\n"
         "from forestslam.paths import config_path\n"
         "from forestslam.datasets.sequence import open_sequence\n"
@@ -239,6 +239,7 @@ def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
         "    bag = sys.argv[1]\n"
         "    tp = TrackingProcess(cfg, bag, open_sequence(bag, cfg.dataset).calibration).__enter__()\n"
         "    next(iter(tp))\n"                   # it tracks; nobody takes its frames from now on
+        + before_kill +
         "    open(sys.argv[2], 'w').write(str(tp._proc.pid))\n"
         "    os.kill(os.getpid(), signal.SIGKILL)\n")
     pid_file, log_file = tmp_path / "child.pid", tmp_path / "killed.log"
@@ -258,42 +259,17 @@ def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
     pytest.fail(f"the tracking process {child} outlived its killed run by 60 s")
 
 
+def test_the_tracking_process_ends_when_the_run_is_killed(tiny_bag, tmp_path):
+    """A run killed outright (SIGKILL: no chance to say so) leaves no tracking process behind,
+    here while the tracker waits to hand over a frame."""
+    _killed_run_leaves_no_tracker(tiny_bag, tmp_path, "")
+
+
 def test_the_tracking_process_ends_when_the_run_is_killed_mid_message(tiny_bag, tmp_path):
     """A run killed while it sends the tracking process a request (half a message in the pipe, the
     tracker blocked reading the rest, which never comes) leaves no tracking process behind."""
-    import signal
-    import time
-
-    script = tmp_path / "killed.py"
-    script.write_text(
-        "import os, signal, struct, sys\n"
-        "from forestslam.config import load_config\n"
-        "from forestslam.paths import config_path\n"
-        "from forestslam.datasets.sequence import open_sequence\n"
-        "from forestslam.tracking_process import TrackingProcess\n"
-        "if __name__ == '__main__':\n"
-        "    cfg = load_config(config_path('synthetic.yaml'), ['features.name=orb+bf'])\n"
-        "    bag = sys.argv[1]\n"
-        "    tp = TrackingProcess(cfg, bag, open_sequence(bag, cfg.dataset).calibration).__enter__()\n"
-        "    next(iter(tp))\n"                   # it tracks and answers requests between frames
-        "    os.write(tp._requests._writer.fileno(), struct.pack('!i', 1 << 20) + bytes(1000))\n"
-        "    open(sys.argv[2], 'w').write(str(tp._proc.pid))\n"
-        "    os.kill(os.getpid(), signal.SIGKILL)\n")
-    pid_file, log_file = tmp_path / "child.pid", tmp_path / "killed.log"
-    with open(log_file, "w") as log:
-        res = subprocess.run([sys.executable, str(script), str(tiny_bag), str(pid_file)], stdout=log, stderr=log,
-                             timeout=300)
-    assert res.returncode == -signal.SIGKILL, log_file.read_text()
-    child = int(pid_file.read_text())
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            os.kill(child, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.5)
-    os.kill(child, signal.SIGKILL)
-    pytest.fail(f"the tracking process {child} outlived its killed run by 60 s")
+    _killed_run_leaves_no_tracker(
+        tiny_bag, tmp_path, "    os.write(tp._requests._writer.fileno(), struct.pack('!i', 1 << 20) + bytes(1000))\n")
 
 
 def test_local_ba_is_written_per_keyframe(run):

@@ -82,18 +82,23 @@ def test_a_window_without_observations_is_left_as_it_is():
     assert np.array_equal(T, np.stack([est[k] for k in variable + fixed]))
 
 
+def _with_each_solver(seq, stat):
+    """Keyframe poses and `stat(LocalBAStats)` of every keyframe, with the GTSAM and the Schur solver."""
+    runs = []
+    for solver in ("gtsam", "schur"):
+        be = Backend(BackendConfig(local_ba_solver=solver), CAM)
+        stats = [be.add_keyframe(kf) for kf in seq.keyframes]
+        runs.append((be.keyframe_poses(), [stat(s) for s in stats]))
+    return runs
+
+
 def test_local_ba_gives_the_same_keyframes_with_either_solver():
     rng = np.random.default_rng(1)
     poses = forward_trajectory(14)
     pts = np.concatenate([landmarks_ahead(T, CAM, 150, rng) for T in poses[::3]])
     fe = [poses[0]] + [perturb(T, rng, 0.05, 1.0) for T in poses[1:]]
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.5, mono_fraction=0.3)
-    runs = {}
-    for solver in ("gtsam", "schur"):
-        be = Backend(BackendConfig(local_ba_solver=solver), CAM)
-        stats = [be.add_keyframe(kf) for kf in seq.keyframes]
-        runs[solver] = be.keyframe_poses(), [(s.iterations, s.n_removed, s.passes) for s in stats]
-    (pa, sa), (pb, sb) = runs["gtsam"], runs["schur"]
+    (pa, sa), (pb, sb) = _with_each_solver(seq, lambda s: (s.iterations, s.n_removed, s.passes))
     assert sa == sb and sum(r for _, r, _ in sa) > 0                  # outliers were removed, alike
     assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
 
@@ -105,11 +110,6 @@ def test_windows_with_an_odometry_between_factor_take_gtsams_steps_too():
     fe = [poses[0]] + [perturb(T, rng, 0.03, 0.5) for T in poses[1:]]
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.3)
     seq.keyframes[5].matches_prev = None           # association lost: keyframe 5 shares no landmark
-    runs = {}
-    for solver in ("gtsam", "schur"):
-        be = Backend(BackendConfig(local_ba_solver=solver), CAM)
-        stats = [be.add_keyframe(kf) for kf in seq.keyframes]
-        runs[solver] = be.keyframe_poses(), [(s.iterations, s.n_removed, s.between_added) for s in stats]
-    (pa, sa), (pb, sb) = runs["gtsam"], runs["schur"]
+    (pa, sa), (pb, sb) = _with_each_solver(seq, lambda s: (s.iterations, s.n_removed, s.between_added))
     assert sa == sb and sum(b for _, _, b in sa) >= 1
     assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
