@@ -153,8 +153,7 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
     optimise = _optimise_schur if cfg.local_ba_solver == "schur" else _optimise_gtsam
     for pass_no in range(2):
         try:
-            obs, e0, e1, iters = optimise(
-                tracks, poses, models, variable_l, fixed_l, lms, betweens)
+            obs, e0, e1, iters = optimise(tracks, poses, models, variable_l, fixed_l, lms, betweens)
         except RuntimeError as e:          # e.g. an indeterminant system: keep the estimates
             log.warning("local BA at keyframe %d failed (%s); estimates kept", stats.kf_id, e)
             stats.ok = False

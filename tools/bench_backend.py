@@ -12,7 +12,20 @@ import argparse
 import os
 import time
 
-import numpy as np
+THREAD_VARS = ("OMP_NUM_THREADS", "TBB_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def _threads_before_numpy() -> None:
+    """--threads into the environment before numpy loads its BLAS (it reads them only then)."""
+    early = argparse.ArgumentParser(add_help=False)
+    early.add_argument("--threads", type=int, default=1)
+    n = early.parse_known_args()[0].threads
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, str(n))
+
+
+_threads_before_numpy()
+import numpy as np  # noqa: E402 - after the thread counts
 
 
 def _summary(name: str, times_ms: np.ndarray, errors_m: np.ndarray) -> None:
@@ -90,8 +103,6 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    for var in ("OMP_NUM_THREADS", "TBB_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, str(args.threads))
 
     from backend.config import BackendConfig
     from forestslam.testing.backend_scenes import long_sequence
