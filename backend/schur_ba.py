@@ -163,11 +163,11 @@ def _inv3(H: np.ndarray) -> np.ndarray:
 def _determinate(H: np.ndarray) -> bool:
     """GTSAM's test of a landmark eliminated alone (choleskyPartial): its 3x3 block has a Cholesky
     factor, and the factor's last pivot is not 2^12 times smaller than the one before it."""
-    l00 = np.sqrt(H[:, 0, 0])
-    l10, l20 = H[:, 0, 1] / l00, H[:, 0, 2] / l00
-    l11 = np.sqrt(H[:, 1, 1] - l10 * l10)
-    l22 = np.sqrt(H[:, 2, 2] - l20 * l20 - ((H[:, 1, 2] - l20 * l10) / l11) ** 2)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):       # a failed pivot is NaN or inf: refused below
+        l00 = np.sqrt(H[:, 0, 0])
+        l10, l20 = H[:, 0, 1] / l00, H[:, 0, 2] / l00
+        l11 = np.sqrt(H[:, 1, 1] - l10 * l10)
+        l22 = np.sqrt(H[:, 2, 2] - l20 * l20 - ((H[:, 1, 2] - l20 * l10) / l11) ** 2)
         if not np.all((l00 > 0) & (l11 > 0) & (l22 > 0)):
             return False
     return bool(np.all(np.frexp(l11)[1] - np.frexp(l22)[1] < 12))
@@ -186,10 +186,11 @@ class _Structure:
 
 
 def _solve(p: BAArrays, lin: _Linearization, lam: float, st: _Structure) -> tuple[np.ndarray, np.ndarray] | None:
-    """The damped normal equations (H + lam I) dx = A^T b with the landmarks eliminated first;
+    """The damped normal equations (H + lam I) dx = A^T b with the landmarks eliminated first:
     (pose steps (K,6), landmark steps (N,3)), or None where GTSAM finds the system indeterminant
-    (a landmark's block fails `_determinate`, the reduced system is not positive definite). With W the landmark-pose blocks of H (one per observation: A_lm^T A_pose) as a
-    dense (3N, 6K) matrix, the reduced system is S = H_pp - W^T H_ll^-1 W."""
+    (a landmark's block fails `_determinate`, or the reduced system is not positive definite).
+    With W the landmark-pose blocks of H (one per observation: A_lm^T A_pose) as a dense (3N, 6K)
+    matrix, the reduced system is S = H_pp - W^T H_ll^-1 W."""
     N, K = len(st.starts), len(p.T_w_c)
     At_l = lin.A_lm.transpose(0, 2, 1)
     Hll = np.add.reduceat(At_l @ lin.A_lm, st.starts, axis=0) + lam * np.eye(3)
