@@ -24,7 +24,7 @@ from frontend.types import StereoCamera
 log = logging.getLogger(__name__)
 
 __all__ = ["L", "X", "Between", "FactorModels", "BAProblem", "build_ba_problem", "observation_chi2",
-           "pose_sigmas", "run_lm"]
+           "reprojection_chi2", "pose_sigmas", "run_lm"]
 
 
 def pose_sigmas(rot_rad: float, trans_m: float) -> np.ndarray:
@@ -182,16 +182,24 @@ def observation_chi2(tracks: Tracks, poses: dict[int, np.ndarray], points: dict[
     kfs = {kf: i for i, kf in enumerate(dict.fromkeys(kf for _, kf in obs))}
     T = np.stack([poses[kf] for kf in kfs])
     row = np.fromiter((kfs[kf] for _, kf in obs), np.intp, n)
-    R, t = T[row, :3, :3], T[row, :3, 3]
     P = np.array([points[lm] for lm, _ in obs], float).reshape(n, 3)
     meas = np.array([(o.uL, o.uR, o.v) for o in (tracks.observations(lm)[kf] for lm, kf in obs)], float)
-    p_c = np.einsum("nji,nj->ni", R, P - t)          # R^T (p_w - t): world -> camera
-    z = p_c[:, 2]
+    sig = np.full((n, 3), float(sigma))
+    if right_sigma is not None:
+        sig[:, 1] = [right_sigma(kf) for _, kf in obs]
+    return reprojection_chi2(T[row], P, meas, sig, camera), ~np.isnan(meas[:, 1])
+
+
+def reprojection_chi2(T_w_c: np.ndarray, points_w: np.ndarray, meas: np.ndarray, sigma: np.ndarray,
+                      camera: StereoCamera) -> np.ndarray:
+    """`observation_chi2` on arrays: per observation row its camera's pose (M,4,4), its landmark
+    (M,3), its measurement (uL, uR, v) (M,3) (uR NaN: monocular) and sigmas (M,3)."""
+    R, t = T_w_c[:, :3, :3], T_w_c[:, :3, 3]
+    p_c = np.einsum("nji,nj->ni", R, points_w - t)          # R^T (p_w - t): world -> camera
     uL, v, uR = project_stereo(camera, p_c)
     stereo = ~np.isnan(meas[:, 1])
-    s_r = np.full(n, sigma) if right_sigma is None else np.array([right_sigma(kf) for _, kf in obs])
-    e = np.stack([(uL - meas[:, 0]) / sigma, np.where(stereo, uR - meas[:, 1], 0.0) / s_r,
-                  (v - meas[:, 2]) / sigma], axis=1)
+    e = np.stack([(uL - meas[:, 0]) / sigma[:, 0], np.where(stereo, uR - meas[:, 1], 0.0) / sigma[:, 1],
+                  (v - meas[:, 2]) / sigma[:, 2]], axis=1)
     chi2 = np.sum(e * e, axis=1)
-    chi2[~(z > 0)] = np.inf
-    return chi2, stereo
+    chi2[~(p_c[:, 2] > 0)] = np.inf
+    return chi2

@@ -6,7 +6,7 @@ After a robust (Huber) Levenberg-Marquardt pass, observations whose non-robust w
 exceeds the chi-square threshold (or that fall behind the camera) are removed and, when gross
 outliers were among them, LM runs again without them. Landmark culling follows in `cull_landmarks`.
 GTSAM's LM is taken step for step by `backend.schur_ba` (the landmarks eliminated first, in numpy;
-the same results at about half the cost).
+the same results at less than half the cost).
 
 Dynamic landmarks (a swaying leaf, a moving shadow) are tested as a whole before that: a landmark
 seen by three or more keyframes whose summed whitened error over all its observations exceeds the
@@ -33,7 +33,7 @@ import numpy as np
 
 from scipy.stats import chi2 as chi2_dist
 
-from backend.graph import L, X, Between, FactorModels, build_ba_problem, observation_chi2, run_lm
+from backend.graph import L, X, Between, FactorModels, build_ba_problem, observation_chi2, reprojection_chi2, run_lm
 from backend.schur_ba import ba_arrays, levenberg_marquardt
 from backend.tracks import Tracks
 
@@ -153,7 +153,7 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
     optimise = _optimise_schur if cfg.local_ba_solver == "schur" else _optimise_gtsam
     for pass_no in range(2):
         try:
-            obs, e0, e1, iters = optimise(tracks, poses, models, variable_l, fixed_l, lms, betweens)
+            obs, e0, e1, iters, chi2, stereo = optimise(tracks, poses, models, variable_l, fixed_l, lms, betweens)
         except RuntimeError as e:          # e.g. an indeterminant system: keep the estimates
             log.warning("local BA at keyframe %d failed (%s); estimates kept", stats.kf_id, e)
             stats.ok = False
@@ -164,10 +164,7 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
         stats.passes += 1
         stats.error_after = e1
         stats.iterations += iters
-        # outlier observations: non-robust chi2 of every observation factor in the graph
-        points = {lm: tracks.point_w(lm) for lm in lms}
-        chi2, stereo = observation_chi2(tracks, poses, points, obs, models.camera, cfg.pixel_sigma,
-                                        models.right_sigma)
+        # outlier observations: by the non-robust chi2 of every observation factor in the graph
         dynamic = set()
         if cfg.dynamic_landmarks and pass_no == 0:
             dynamic = set(dynamic_landmarks(obs, chi2, stereo, cfg.dynamic_p_value))
@@ -193,23 +190,27 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
 
 def _optimise_gtsam(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable: list[int],
                     fixed: list[int], lms: list[int], betweens: list[Between]
-                    ) -> tuple[list[tuple[int, int]], float, float, int]:
+                    ) -> tuple[list[tuple[int, int]], float, float, int, np.ndarray, np.ndarray]:
     """One LM pass on the GTSAM graph; poses and landmarks are updated in place. Returns the
-    (landmark, kf id) of each observation factor, the errors before and after, and the iterations."""
+    (landmark, kf id) of each observation factor, the errors before and after, the iterations, and
+    each observation's non-robust chi2 after it and whether it is a stereo one (`observation_chi2`)."""
     cfg = models.cfg
     prob = build_ba_problem(tracks, poses, models, variable, fixed, lms, betweens)
     result, e0, e1, iters = run_lm(prob.graph, prob.values, cfg.local_ba_iterations, cfg.local_ba_relative_tol)
     for k in variable:
         poses[k] = result.atPose3(X(k)).matrix()
-    for lm in lms:
-        tracks.set_point_w(lm, result.atPoint3(L(lm)))
-    return prob.obs, e0, e1, iters
+    points = {lm: result.atPoint3(L(lm)) for lm in lms}
+    for lm, p in points.items():
+        tracks.set_point_w(lm, p)
+    chi2, stereo = observation_chi2(tracks, poses, points, prob.obs, models.camera, cfg.pixel_sigma,
+                                    models.right_sigma)
+    return prob.obs, e0, e1, iters, chi2, stereo
 
 
 def _optimise_schur(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable: list[int],
                     fixed: list[int], lms: list[int], betweens: list[Between]
-                    ) -> tuple[list[tuple[int, int]], float, float, int]:
-    """The same pass as `_optimise_gtsam` with the Schur-complement solver."""
+                    ) -> tuple[list[tuple[int, int]], float, float, int, np.ndarray, np.ndarray]:
+    """The same pass as `_optimise_gtsam` with the Schur-complement solver (the chi2 from its arrays)."""
     cfg = models.cfg
     arrays, obs = ba_arrays(tracks, poses, models, variable, fixed, lms, betweens)
     T, P, e0, e1, iters = levenberg_marquardt(arrays, models.camera, cfg.huber_k, cfg.local_ba_iterations,
@@ -218,7 +219,9 @@ def _optimise_schur(tracks: Tracks, poses: dict[int, np.ndarray], models: Factor
         poses[k] = T[i]
     for lm, p in zip(lms, P):
         tracks.set_point_w(lm, p)
-    return obs, e0, e1, iters
+    T[len(variable):] = arrays.T_w_c[len(variable):]      # the fixed keyframes stay where they were
+    chi2 = reprojection_chi2(T[arrays.kf], P[arrays.lm], arrays.meas, arrays.sigma, models.camera)
+    return obs, e0, e1, iters, chi2, ~np.isnan(arrays.meas[:, 1])
 
 
 def cull_landmarks(tracks: Tracks, candidates, newest_kf: int) -> int:

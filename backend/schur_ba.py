@@ -1,12 +1,14 @@
-"""The local bundle adjustment's solver: GTSAM's Levenberg-Marquardt, step for step, on the
-stereo / monocular observation factors of `backend.graph`, with the landmarks eliminated first
-(the Schur complement) and every observation factor evaluated at once in numpy.
+"""The bundle adjustments' solver (the local BA's windows and the final BA): GTSAM's
+Levenberg-Marquardt, step for step, on the stereo / monocular observation factors of
+`backend.graph`, with the landmarks eliminated first (the Schur complement) and every
+observation factor evaluated at once in numpy.
 
 A local BA window is a few poses and about a thousand landmarks. GTSAM eliminates that graph
 with its general multifrontal Cholesky, building and factoring a clique per landmark in every
-iteration; here each landmark's 3x3 block is inverted in one batched call and the poses' reduced
+iteration; here the landmarks' 3x3 blocks are factored in one batched call and the poses' reduced
 system (6 per optimised keyframe) is solved densely: the same steps at a fraction of the cost
-(tools/bench_backend.py). The algorithm is GTSAM's own (LevenbergMarquardtOptimizer with its
+(tools/bench_backend.py). The final BA's thousands of landmarks are eliminated a chunk at a time,
+each chunk over the few keyframes that observe it. The algorithm is GTSAM's own (LevenbergMarquardtOptimizer with its
 default parameters): lambda from 1e-5, x10 / /10, a step accepted when its model fidelity exceeds
 1e-3, GTSAM's stopping rules, the Huber kernel re-weighting each factor's whitened block, a point
 at or behind a camera giving the constant error 2 fx with zero Jacobians, a step refused as
@@ -132,94 +134,136 @@ def _evaluate(p: BAArrays, T: np.ndarray, P: np.ndarray, cam: StereoCamera, hube
     if not jacobians:
         return error, None
     sw = np.sqrt(np.where(d <= huber_k, 1.0, huber_k / np.maximum(d, 1e-300)))
-    Jp = np.zeros((len(z), 3, 3))                           # d residual / d p_c
-    Jp[:, 0, 0] = Jp[:, 1, 0] = cam.fx * zi
-    Jp[:, 0, 2] = -cam.fx * x * zi * zi
-    Jp[:, 1, 2] = -cam.fx * (x - cam.baseline) * zi * zi
-    Jp[:, 2, 1] = cam.fy * zi
-    Jp[:, 2, 2] = -cam.fy * y * zi * zi
-    Jp[mono, 1] = 0.0
-    Jp[~front] = 0.0
-    Jp *= (sw[:, None] / p.sigma)[:, :, None]
-    dpc = np.zeros((len(z), 3, 6))                          # d p_c / d xi: [p_c]x, -I
-    dpc[:, 0, 1], dpc[:, 0, 2] = -z, y
-    dpc[:, 1, 0], dpc[:, 1, 2] = z, -x
-    dpc[:, 2, 0], dpc[:, 2, 1] = -y, x
-    dpc[:, 0, 3] = dpc[:, 1, 4] = dpc[:, 2, 5] = -1.0
-    return error, _Linearization(Jp @ dpc, Jp @ R.transpose(0, 2, 1), -sw[:, None] * e, A_pf, b_pf)
+    w = np.where(front[:, None], sw[:, None] / p.sigma, 0.0)   # each row's weight; none behind the camera
+    w[mono, 1] = 0.0
+    # d residual / d p_c, row by row: [a0, 0, c0], [a1, 0, c1], [0, a2, c2]
+    a0, a1, a2 = w[:, 0] * cam.fx * zi, w[:, 1] * cam.fx * zi, w[:, 2] * cam.fy * zi
+    c0, c1, c2 = -a0 * x * zi, -a1 * (x - cam.baseline) * zi, -a2 * y * zi
+    Jp = np.zeros((len(z), 3, 3))
+    Jp[:, 0, 0], Jp[:, 0, 2] = a0, c0
+    Jp[:, 1, 0], Jp[:, 1, 2] = a1, c1
+    Jp[:, 2, 1], Jp[:, 2, 2] = a2, c2
+    # d p_c / d xi = [[p_c]x, -I], so d residual / d xi = [Jp [p_c]x, -Jp]
+    A_pose = np.empty((len(z), 3, 6))
+    A_pose[:, 0, 0], A_pose[:, 0, 1], A_pose[:, 0, 2] = -c0 * y, c0 * x - a0 * z, a0 * y
+    A_pose[:, 1, 0], A_pose[:, 1, 1], A_pose[:, 1, 2] = -c1 * y, c1 * x - a1 * z, a1 * y
+    A_pose[:, 2, 0], A_pose[:, 2, 1], A_pose[:, 2, 2] = a2 * z - c2 * y, c2 * x, -a2 * x
+    A_pose[:, :, 3:] = -Jp
+    return error, _Linearization(A_pose, Jp @ R.transpose(0, 2, 1), -sw[:, None] * e, A_pf, b_pf)
 
 
-def _inv3(H: np.ndarray) -> np.ndarray:
-    """Inverses of (N, 3, 3) matrices (the adjugate over the determinant)."""
-    a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-    d, e, f = H[:, 1, 0], H[:, 1, 1], H[:, 1, 2]
-    g, h, i = H[:, 2, 0], H[:, 2, 1], H[:, 2, 2]
-    adj = np.stack([e * i - f * h, c * h - b * i, b * f - c * e,
-                    f * g - d * i, a * i - c * g, c * d - a * f,
-                    d * h - e * g, b * g - a * h, a * e - b * d], axis=1).reshape(-1, 3, 3)
-    return adj / (a * adj[:, 0, 0] + b * adj[:, 1, 0] + c * adj[:, 2, 0])[:, None, None]
-
-
-def _determinate(H: np.ndarray) -> bool:
-    """GTSAM's test of a landmark eliminated alone (choleskyPartial): its 3x3 block has a Cholesky
-    factor, and the factor's last pivot is not 2^12 times smaller than the one before it."""
+def _cholesky3(H: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """The lower Cholesky factors L (H = L L^T) of (N, 3, 3) blocks as their six entries
+    (l00, l10, l20, l11, l21, l22), or None where GTSAM's test of a landmark eliminated alone
+    (choleskyPartial) refuses one: a block without a Cholesky factor, or whose factor's last
+    pivot is 2^12 times smaller than the one before it."""
     with np.errstate(invalid="ignore", divide="ignore"):       # a failed pivot is NaN or inf: refused below
         l00 = np.sqrt(H[:, 0, 0])
         l10, l20 = H[:, 0, 1] / l00, H[:, 0, 2] / l00
         l11 = np.sqrt(H[:, 1, 1] - l10 * l10)
-        l22 = np.sqrt(H[:, 2, 2] - l20 * l20 - ((H[:, 1, 2] - l20 * l10) / l11) ** 2)
+        l21 = (H[:, 1, 2] - l20 * l10) / l11
+        l22 = np.sqrt(H[:, 2, 2] - l20 * l20 - l21 * l21)
         if not np.all((l00 > 0) & (l11 > 0) & (l22 > 0)):
-            return False
-    return bool(np.all(np.frexp(l11)[1] - np.frexp(l22)[1] < 12))
+            return None
+    if not np.all(np.frexp(l11)[1] - np.frexp(l22)[1] < 12):
+        return None
+    return l00, l10, l20, l11, l21, l22
+
+
+def _forward3(L: tuple[np.ndarray, ...], B: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """L^-1 B for (N, 3, ...) right-hand sides, or for (M, 3, ...) ones each with block `rows[m]`."""
+    factors = (x if rows is None else x[rows] for x in L)
+    l00, l10, l20, l11, l21, l22 = (x.reshape(x.shape + (1,) * (B.ndim - 2)) for x in factors)
+    y0 = B[:, 0] / l00
+    y1 = (B[:, 1] - l10 * y0) / l11
+    y2 = (B[:, 2] - l20 * y0 - l21 * y1) / l22
+    return np.stack([y0, y1, y2], axis=1)
+
+
+def _backward3(L: tuple[np.ndarray, ...], y: np.ndarray) -> np.ndarray:
+    """L^-T y for (N, 3) vectors."""
+    l00, l10, l20, l11, l21, l22 = L
+    x2 = y[:, 2] / l22
+    x1 = (y[:, 1] - l21 * x2) / l11
+    x0 = (y[:, 0] - l10 * x1 - l20 * x2) / l00
+    return np.stack([x0, x1, x2], axis=1)
+
+
+CHUNK_LANDMARKS = 2048    # landmarks per dense block of the elimination: a local window's are one block
 
 
 class _Structure:
-    """What stays the same over one optimisation: each landmark's first row, and the rows of each pose."""
+    """What stays the same over one optimisation: each landmark's first row, the rows of each
+    pose, and the chunks of consecutive landmarks the elimination takes one at a time (each
+    with its first and last landmark and row, the poses its rows observe and each row's index
+    among those)."""
 
     def __init__(self, p: BAArrays) -> None:
-        self.starts = np.flatnonzero(np.r_[True, np.diff(p.lm) != 0]) if len(p.lm) else np.zeros(0, np.intp)
-        if len(self.starts) != len(p.points_w) or not np.all(p.lm[self.starts] == np.arange(len(self.starts))):
+        M, N = len(p.lm), len(p.points_w)
+        self.starts = np.flatnonzero(np.r_[True, np.diff(p.lm) != 0]) if M else np.zeros(0, np.intp)
+        if len(self.starts) != N or not np.all(p.lm[self.starts] == np.arange(len(self.starts))):
             raise ValueError("every landmark needs observations, and the rows must be grouped by landmark")
         order = np.argsort(p.kf, kind="stable")
         bounds = np.searchsorted(p.kf[order], np.arange(len(p.T_w_c) + 1))
         self.pose_rows = [order[bounds[k]:bounds[k + 1]] for k in range(len(p.T_w_c))]
+        self.chunks = []
+        for l0 in range(0, N, CHUNK_LANDMARKS):
+            l1 = min(l0 + CHUNK_LANDMARKS, N)
+            r0, r1 = self.starts[l0], (self.starts[l1] if l1 < N else M)
+            poses, row_pose = np.unique(p.kf[r0:r1], return_inverse=True)
+            self.chunks.append((l0, l1, r0, r1, poses, row_pose))
 
 
-def _solve(p: BAArrays, lin: _Linearization, lam: float, st: _Structure) -> tuple[np.ndarray, np.ndarray] | None:
+class _Normal:
+    """The undamped normal equations H dx = A^T b of one linearization, in the blocks the
+    elimination uses (shared by every lambda tried there): the landmarks' 3x3 blocks H_ll (N,3,3)
+    and gradients g_l (N,3), the landmark-pose blocks W (one per observation: A_lm^T A_pose,
+    (M,3,6)), and the poses' H_pp (6K,6K) and g_p (6K,)."""
+
+    def __init__(self, p: BAArrays, lin: _Linearization, st: _Structure) -> None:
+        At_l = lin.A_lm.transpose(0, 2, 1)
+        self.Hll = np.add.reduceat(At_l @ lin.A_lm, st.starts, axis=0)
+        self.gl = np.add.reduceat(np.einsum("mji,mj->mi", lin.A_lm, lin.b), st.starts, axis=0)
+        self.W = At_l @ lin.A_pose
+        self.Hpp = lin.A_pf.T @ lin.A_pf
+        self.gp = lin.A_pf.T @ lin.b_pf
+        for k, rows in enumerate(st.pose_rows):
+            A = lin.A_pose[rows].reshape(-1, 6)
+            self.Hpp[6 * k:6 * k + 6, 6 * k:6 * k + 6] += A.T @ A
+            self.gp[6 * k:6 * k + 6] += A.T @ lin.b[rows].reshape(-1)
+
+
+def _solve(p: BAArrays, ne: _Normal, lam: float, st: _Structure) -> tuple[np.ndarray, np.ndarray] | None:
     """The damped normal equations (H + lam I) dx = A^T b with the landmarks eliminated first:
     (pose steps (K,6), landmark steps (N,3)), or None where GTSAM finds the system indeterminant
-    (a landmark's block fails `_determinate`, or the reduced system is not positive definite).
-    With W the landmark-pose blocks of H (one per observation: A_lm^T A_pose) as a dense (3N, 6K)
-    matrix, the reduced system is S = H_pp - W^T H_ll^-1 W."""
-    N, K = len(st.starts), len(p.T_w_c)
-    At_l = lin.A_lm.transpose(0, 2, 1)
-    Hll = np.add.reduceat(At_l @ lin.A_lm, st.starts, axis=0) + lam * np.eye(3)
-    if not _determinate(Hll):
+    (a landmark's block fails `_cholesky3`'s test, or the reduced system is not positive definite).
+    With H_ll = L L^T per landmark and U = L^-1 W as a dense matrix (a landmark's 3 rows, 6 columns
+    per pose), the reduced system is S = H_pp - U^T U and its right-hand side g_p - U^T L^-1 g_l;
+    U is built and applied a chunk of landmarks at a time, over the poses that chunk observes."""
+    N, K = len(ne.Hll), len(p.T_w_c)
+    L = _cholesky3(ne.Hll + lam * np.eye(3))
+    if L is None:
         return None
-    Hinv = _inv3(Hll)
-    gl = np.add.reduceat(np.einsum("mji,mj->mi", lin.A_lm, lin.b), st.starts, axis=0)
-    Wm = At_l @ lin.A_pose                                  # (M, 3, 6)
-    W = np.zeros((N, 3, K, 6))
-    W[p.lm, :, p.kf] = Wm
-    V = np.zeros((N, 3, K, 6))                              # H_ll^-1 W
-    V[p.lm, :, p.kf] = Hinv[p.lm] @ Wm
-    W, V = W.reshape(3 * N, 6 * K), V.reshape(3 * N, 6 * K)
-    S = -(W.T @ V)
-    gp = np.empty((K, 6))
-    for k, rows in enumerate(st.pose_rows):
-        A = lin.A_pose[rows].reshape(-1, 6)
-        S[6 * k:6 * k + 6, 6 * k:6 * k + 6] += A.T @ A
-        gp[k] = A.T @ lin.b[rows].reshape(-1)
-    S += lin.A_pf.T @ lin.A_pf
+    Y = _forward3(L, ne.W, p.lm)
+    zl = _forward3(L, ne.gl)
+    S, rhs = ne.Hpp.copy(), ne.gp.copy()
     S[np.diag_indices(6 * K)] += lam
-    rhs = gp.reshape(-1) + lin.A_pf.T @ lin.b_pf - V.T @ gl.reshape(-1)
+    parts = []
+    for l0, l1, r0, r1, poses, row_pose in st.chunks:
+        U = np.zeros((l1 - l0, 3, len(poses), 6))
+        U.transpose(0, 2, 1, 3)[p.lm[r0:r1] - l0, row_pose] = Y[r0:r1]
+        U = U.reshape(3 * (l1 - l0), 6 * len(poses))
+        cols = (6 * poses[:, None] + np.arange(6)).reshape(-1)
+        S[np.ix_(cols, cols)] -= U.T @ U
+        rhs[cols] -= U.T @ zl[l0:l1].reshape(-1)
+        parts.append((U, cols))
     try:
         Lc = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         return None
     dp = np.linalg.solve(Lc.T, np.linalg.solve(Lc, rhs))
-    dl = np.einsum("nij,nj->ni", Hinv, gl - (W @ dp).reshape(N, 3))
-    return dp.reshape(K, 6), dl
+    Udp = np.concatenate([U @ dp[cols] for U, cols in parts]).reshape(N, 3) if parts else np.zeros((0, 3))
+    return dp.reshape(K, 6), _backward3(L, zl - Udp)
 
 
 def _linear_error(p: BAArrays, lin: _Linearization, dp: np.ndarray, dl: np.ndarray) -> float:
@@ -249,9 +293,10 @@ def levenberg_marquardt(p: BAArrays, cam: StereoCamera, huber_k: float, max_iter
         current = error
         _, lin = _evaluate(p, T, P, cam, huber_k, True)
         old_linear = 0.5 * float(np.einsum("mi,mi->", lin.b, lin.b) + lin.b_pf @ lin.b_pf)
+        ne = _Normal(p, lin, st)
         while True:                                         # GTSAM's tryLambda
             success = stop = False
-            solved = _solve(p, lin, lam, st)
+            solved = _solve(p, ne, lam, st)
             if solved is not None:
                 dp, dl = solved
                 linear_change = old_linear - _linear_error(p, lin, dp, dl)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import backend.local_ba as local_ba
+import backend.schur_ba as schur_ba
 from backend import Backend
 from backend.config import BackendConfig
 from backend.graph import Between, FactorModels, build_ba_problem, run_lm
@@ -47,8 +48,9 @@ def _window(seed: int, n_kf: int = 6, n_lm: int = 200):
     return tracks, est, models, list(range(1, n_kf)), [0], lms, betweens
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_schur_solver_takes_gtsams_steps(seed):
+@pytest.mark.parametrize("seed, chunk", [(0, 2048), (1, 2048), (2, 2048), (0, 37)])
+def test_the_schur_solver_takes_gtsams_steps(seed, chunk, monkeypatch):
+    monkeypatch.setattr(schur_ba, "CHUNK_LANDMARKS", chunk)           # 37: the landmarks in six chunks
     tracks, est, models, variable, fixed, lms, betweens = _window(seed)
     cfg = models.cfg
     prob = build_ba_problem(tracks, est, models, variable, fixed, lms, betweens)
@@ -113,3 +115,4 @@ def test_windows_with_an_odometry_between_factor_take_gtsams_steps_too():
     (pa, sa), (pb, sb) = _with_each_solver(seq, lambda s: (s.iterations, s.n_removed, s.between_added))
     assert sa == sb and sum(b for _, _, b in sa) >= 1
     assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
+
