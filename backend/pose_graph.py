@@ -12,6 +12,7 @@ import gtsam
 import numpy as np
 
 from backend.graph import L, X, Between, FactorModels, build_ba_problem, run_lm
+from backend.schur_ba import ba_arrays, levenberg_marquardt
 from backend.tracks import Tracks
 from frontend.geometry import inv_T
 
@@ -63,14 +64,22 @@ def full_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], gauge_k
                            landmarks: list[int]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
     """Robust BA over every keyframe and `landmarks` (+ odometry betweens and loop factors).
     Returns (new poses, new landmark positions)."""
+    cfg = models.cfg
     variable = [k for k in poses if k != gauge_kf]
     extra = [lp.factor(models) for lp in loops]
-    prob = build_ba_problem(tracks, poses, models, variable, [gauge_kf], landmarks, betweens, extra_factors=extra)
-    result, e0, e1, iters = run_lm(prob.graph, prob.values, models.cfg.final_ba_iterations,
-                                  models.cfg.final_ba_relative_tol)
-    log.info("final BA: %d keyframes, %d landmarks, %d observations: error %.4g -> %.4g (%d iterations)",
-             len(poses), len(landmarks), len(prob.obs), e0, e1, iters)
     new_poses = dict(poses)
-    for k in variable:
-        new_poses[k] = result.atPose3(X(k)).matrix()
-    return new_poses, {lm: result.atPoint3(L(lm)) for lm in landmarks}
+    if cfg.final_ba_solver == "schur":
+        arrays, obs = ba_arrays(tracks, poses, models, variable, [gauge_kf], landmarks, betweens, extra)
+        T, P, e0, e1, iters = levenberg_marquardt(arrays, models.camera, cfg.huber_k, cfg.final_ba_iterations,
+                                                  cfg.final_ba_relative_tol)
+        new_poses.update(zip(variable, T))
+        new_points = dict(zip(landmarks, P))
+    else:
+        prob = build_ba_problem(tracks, poses, models, variable, [gauge_kf], landmarks, betweens, extra_factors=extra)
+        result, e0, e1, iters = run_lm(prob.graph, prob.values, cfg.final_ba_iterations, cfg.final_ba_relative_tol)
+        obs = prob.obs
+        new_poses.update((k, result.atPose3(X(k)).matrix()) for k in variable)
+        new_points = {lm: result.atPoint3(L(lm)) for lm in landmarks}
+    log.info("final BA: %d keyframes, %d landmarks, %d observations: error %.4g -> %.4g (%d iterations)",
+             len(poses), len(landmarks), len(obs), e0, e1, iters)
+    return new_poses, new_points

@@ -50,15 +50,17 @@ class BAArrays:
 
 
 def ba_arrays(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels, variable_kfs: list[int],
-              fixed_kfs: list[int], landmarks: list[int], betweens: Iterable[Between] = ()
-              ) -> tuple[BAArrays, list[tuple[int, int]]]:
+              fixed_kfs: list[int], landmarks: list[int], betweens: Iterable[Between] = (),
+              extra_factors: Iterable = ()) -> tuple[BAArrays, list[tuple[int, int]]]:
     """The problem `build_ba_problem` would make: its observation factors of `landmarks` as arrays
-    (the same rows, in its order, with the same sigmas), its priors holding `fixed_kfs` and its
-    between factors; and the (landmark, kf id) of each observation row."""
+    (the same rows, in its order, with the same sigmas), its priors holding `fixed_kfs`, its
+    between factors and `extra_factors` (GTSAM factors on poses, e.g. loops); and the
+    (landmark, kf id) of each observation row."""
     kfs = list(variable_kfs) + list(fixed_kfs)
     in_graph = set(kfs)
     pose_factors = [gtsam.PriorFactorPose3(X(k), gtsam.Pose3(poses[k]), models.fixed) for k in fixed_kfs]
     pose_factors += [b.factor() for b in betweens if b.a in in_graph and b.b in in_graph]
+    pose_factors += list(extra_factors)
     k_index = {k: i for i, k in enumerate(kfs)}
     use_mono = models.cfg.use_mono_observations
     sigma = models.cfg.pixel_sigma

@@ -116,3 +116,25 @@ def test_windows_with_an_odometry_between_factor_take_gtsams_steps_too():
     assert sa == sb and sum(b for _, _, b in sa) >= 1
     assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
 
+
+def test_the_final_ba_gives_the_same_keyframes_with_either_solver(monkeypatch):
+    monkeypatch.setattr(schur_ba, "CHUNK_LANDMARKS", 100)              # several chunks of landmarks
+    rng = np.random.default_rng(2)
+    poses = forward_trajectory(12)
+    pts = np.concatenate([landmarks_ahead(T, CAM, 120, rng) for T in poses[::3]])
+    fe = [poses[0]] + [perturb(T, rng, 0.05, 1.0) for T in poses[1:]]
+    seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.5, mono_fraction=0.2)
+    runs = []
+    for solver in ("gtsam", "schur"):
+        be = Backend(BackendConfig(final_ba_solver=solver), CAM)
+        for kf in seq.keyframes:
+            be.add_keyframe(kf)
+        be.add_loop(0, 11, inv_T(poses[0]) @ poses[11])
+        be.optimize_global(full_ba=False)
+        graph_only = be.keyframe_poses()
+        be.optimize_global(full_ba=True)
+        runs.append((graph_only, be.keyframe_poses(), be.landmarks()))
+    (ga, pa, (ia, la)), (gb, pb, (ib, lb)) = runs
+    assert max(np.abs(pa[k] - ga[k]).max() for k in pa) > 1e-4          # the full BA moved the keyframes
+    assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
+    assert np.array_equal(ia, ib) and len(ia) > 300 and np.abs(la - lb).max() < 1e-8
