@@ -309,6 +309,46 @@ def test_bench_pipeline_has_a_row_per_condition_and_seed(tmp_path, monkeypatch, 
     assert "| both | orb+bf | 2 | 0.0400 | 0.0200 | 0.0200 |" in out
 
 
+def test_bench_pipeline_repeat_shows_the_median_round_and_the_range(tmp_path, monkeypatch, capsys):
+    """--repeat 3: every row runs three times, round after round, and the table shows the run with
+    the median SLAM frames/s (its ATE beside it) and the range over the rounds."""
+    import importlib.util
+    import json
+    import sys
+
+    tool = Path(__file__).parents[1] / "tools" / "bench_pipeline.py"
+    spec = importlib.util.spec_from_file_location("bench_pipeline", tool)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    fps = iter([3.0, 30.0, 1.0, 10.0, 2.0, 20.0])          # rounds of (orb+bf, aliked+lightglue)
+    order = []
+
+    def fake_run(cmd, check=True, **_):
+        args = dict(zip(cmd, cmd[1:]))
+        if "synth" in cmd:
+            (Path(args["--out"]) / f"{args['--name']}.meta.json").write_text(json.dumps({"fps": 10.0}))
+            return
+        out = Path(args["--out"])
+        out.mkdir(parents=True)
+        order.append(args["--features"])
+        f = next(fps)
+        (out / "metrics.json").write_text(json.dumps({
+            "frames": 6, "keyframes": 2, "timings": {"fps": 1.0, "slam_fps": f},
+            "trajectories": {"slam": {"ate_rmse_m": f / 1000}}, "loop": {"accepted": 0}}))
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    monkeypatch.setattr(sys, "argv", ["bench_pipeline.py", "--frames", "6", "--scales", "0.25", "--repeat", "3",
+                                      "--features", "orb+bf", "aliked+lightglue",
+                                      "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r")])
+    assert bench.main() == 0
+    assert order == ["orb+bf", "aliked+lightglue"] * 3
+    lines = capsys.readouterr().out.splitlines()
+    assert "SLAM frames/s range" in lines[0]
+    rows = {r.split(" | ")[3]: r for r in lines if r.startswith("| loop6-")}
+    assert " | 2.00 | 1.00-3.00 | " in rows["orb+bf"] and " | 0.0020 | " in rows["orb+bf"]
+    assert " | 20.00 | 10.00-30.00 | " in rows["aliked+lightglue"] and " | 0.0200 | " in rows["aliked+lightglue"]
+
+
 def test_leaderboard_and_ablation_get_an_orbslam3_row_where_pyorbslam3_is_installed(tmp_path, monkeypatch, capsys):
     import forestslam.pipeline
     from forestslam.cli import main

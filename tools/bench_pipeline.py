@@ -16,12 +16,16 @@ trajectory is computed only with --set eval.compare_ba=true (it runs a second ba
     .venv/bin/python tools/bench_pipeline.py --bag data/loop800.bag --set odometry.between_keyframes=match
     .venv/bin/python tools/bench_pipeline.py --frames 360 --conditions sharp exposure sway both --seeds 21 22 23
     .venv/bin/python tools/bench_pipeline.py --features aliked+lightglue orb+bf --peers   # and ORB-SLAM3
+    .venv/bin/python tools/bench_pipeline.py --features orb+bf --peers --repeat 3         # median of 3 rounds
 
 Sequences are rendered once into --data (`forest-slam synth`) and reused; with --conditions, one
 loop per (condition, seed): sharp, exposure (--exposure-jitter 0.2), sway (--sway 0.3) or both, and
 a second table gives each condition's mean ATE over the seeds. Each run is its own
-process (peak RSS is that process's), writing into --out/<sequence>-<features>-<scale>.
-Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone. --peers adds a row
+process (peak RSS is that process's), writing into --out/<sequence>-<features>-<scale> (the
+last round's).
+Wall-clock numbers on a shared machine vary by +-20 %: run the benchmark alone, and with
+--repeat N it runs every row N times in interleaved rounds (each round every front end, then the
+peer) and shows the run with the median SLAM frames/s, with the range over the rounds. --peers adds a row
 of ORB-SLAM3 stereo (`forest-slam peer orbslam3`, pyorbslam3: `make peers`) on each sequence,
 measured over the same spans: its tracking frames/s over its tracking loop (local mapping and
 loop closing in its own threads), its startup the sequence's opening and the vocabulary's
@@ -159,19 +163,58 @@ def fmt(v, nd=1) -> str:
     return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
 
+def median_rows(runs: list[list[dict]]) -> list[dict]:
+    """Per row position, the round with the median SLAM frames/s (the lower middle of an even
+    count), with `slam_fps_range` (min-max over the rounds) where there were several."""
+    out = []
+    for same in zip(*runs):
+        ranked = sorted(same, key=lambda r: r.get("slam_fps") or 0.0)
+        r = dict(ranked[(len(ranked) - 1) // 2])
+        if len(ranked) > 1:
+            r["slam_fps_range"] = f"{ranked[0].get('slam_fps') or 0.0:.2f}-{ranked[-1].get('slam_fps') or 0.0:.2f}"
+        out.append(r)
+    return out
+
+
 def table(rows: list[dict]) -> str:
-    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "slam_fps", "rt_factor", "tracking_fps",
-            "startup_s", "fps"] + \
+    ranges = any("slam_fps_range" in r for r in rows)
+    cols = ["sequence", "condition", "seed", "features", "frames", "keyframes", "slam_fps"] + \
+        (["slam_fps_range"] if ranges else []) + ["rt_factor", "tracking_fps", "startup_s", "fps"] + \
         [s for _, s in STAGES] + \
         ["wall_s", "peak_rss_mb", "ate_odometry_m", "ate_ba_m", "ate_slam_m", "loops"]
-    head = ["sequence", "condition", "seed", "features", "frames", "kf", "SLAM frames/s", "x real time",
-            "tracking frames/s", "startup s", "whole run frames/s"] + \
+    head = ["sequence", "condition", "seed", "features", "frames", "kf", "SLAM frames/s"] + \
+        (["SLAM frames/s range"] if ranges else []) + ["x real time", "tracking frames/s", "startup s",
+                                                        "whole run frames/s"] + \
         [f"{s} ms (med/p95)" for _, s in STAGES] + ["wall s", "peak RSS MB", "ATE odo m", "ATE BA m", "ATE SLAM m", "loops"]
     from forestslam.reporting.tables import markdown_table
 
     two = ("fps", "slam_fps", "rt_factor", "tracking_fps")
     nd = {c: 4 if c.startswith("ate_") else (2 if c in two else (1 if c == "startup_s" else 0)) for c in cols}
     return markdown_table(head, [[fmt(r.get(c), nd[c]) for c in cols] for r in rows])
+
+
+def run_round(sequences: list[tuple[str, Path, str, int]], args: argparse.Namespace, label: str) -> list[dict]:
+    """One run of every front end (then the peer) on every sequence: a row each."""
+    rows = []
+    for name, bag, condition, seed in sequences:
+        meta_file = bag.with_name(bag.stem + ".meta.json")
+        fps_camera = json.loads(meta_file.read_text()).get("fps", 10.0) if meta_file.is_file() else 10.0
+        for features in args.features:
+            out = args.out / f"{name}-{features}"
+            m, wall = run_one(bag, out, features, args.set)
+            rows.append({**row(name, features, m, wall, fps_camera), "condition": condition, "seed": seed})
+            print(f"{name} {features}{label}: {fmt(rows[-1]['slam_fps'], 2)} frames/s to the map "
+                  f"({fmt(rows[-1]['tracking_fps'], 2)} while tracking, {rows[-1]['fps']:.2f} for the whole run), "
+                  f"ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
+                  file=sys.stderr)
+        if args.peers:
+            r = run_peer(bag, args.out / f"{name}-orbslam3")
+            rows.append({**r, "sequence": name, "rt_factor": r["slam_fps"] / fps_camera, "condition": condition,
+                         "seed": seed})
+            print(f"{name} orbslam3{label}: {rows[-1]['slam_fps']:.2f} frames/s to its final result "
+                  f"({r['tracking_fps']:.2f} while tracking), ATE final {fmt(r.get('ate_slam_m'), 4)} m",
+                  file=sys.stderr)
+    return rows
 
 
 def main() -> int:
@@ -191,6 +234,7 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", type=Path, help="also write the rows as JSON")
     p.add_argument("--peers", action="store_true", help="also ORB-SLAM3 stereo on each sequence (make peers)")
+    p.add_argument("--repeat", type=int, default=1, metavar="N", help="N interleaved rounds; the median run per row")
     args = p.parse_args()
 
     args.data.mkdir(parents=True, exist_ok=True)
@@ -199,25 +243,13 @@ def main() -> int:
 
         if why := available():
             p.error(why)
-    rows = []
-    for name, bag, condition, seed in planned_sequences(args):
-        meta_file = bag.with_name(bag.stem + ".meta.json")
-        fps_camera = json.loads(meta_file.read_text()).get("fps", 10.0) if meta_file.is_file() else 10.0
-        for features in args.features:
-            out = args.out / f"{name}-{features}"
-            m, wall = run_one(bag, out, features, args.set)
-            rows.append({**row(name, features, m, wall, fps_camera), "condition": condition, "seed": seed})
-            print(f"{name} {features}: {fmt(rows[-1]['slam_fps'], 2)} frames/s to the map "
-                  f"({fmt(rows[-1]['tracking_fps'], 2)} while tracking, {rows[-1]['fps']:.2f} for the whole run), "
-                  f"ATE SLAM {fmt(rows[-1]['ate_slam_m'], 4)} m",
-                  file=sys.stderr)
-        if args.peers:
-            r = run_peer(bag, args.out / f"{name}-orbslam3")
-            rows.append({**r, "sequence": name, "rt_factor": r["slam_fps"] / fps_camera, "condition": condition,
-                         "seed": seed})
-            print(f"{name} orbslam3: {rows[-1]['slam_fps']:.2f} frames/s to its final result "
-                  f"({r['tracking_fps']:.2f} while tracking), ATE final {fmt(r.get('ate_slam_m'), 4)} m",
-                  file=sys.stderr)
+    if args.repeat < 1:
+        p.error("--repeat needs at least 1 round")
+    sequences = planned_sequences(args)
+    runs = []
+    for round_no in range(args.repeat):
+        runs.append(run_round(sequences, args, f" (round {round_no + 1} of {args.repeat})" if args.repeat > 1 else ""))
+    rows = median_rows(runs)
     print(table(rows))
     if args.conditions:
         print()
