@@ -154,6 +154,39 @@ def test_the_run_ends_the_tracking_process_before_its_final_stages(tiny_bag, tmp
     assert events[:2] == [("stop", True), ("finish", [])]
 
 
+def test_the_odometry_map_is_fused_while_the_final_optimisation_runs(tiny_bag, tmp_path, monkeypatch):
+    """MapFusion fuses the odometry-only map in its own thread as soon as Tracking has ended (its
+    keyframe poses are final then): the final optimisation starts only once that fusion has, and
+    the SLAM map follows in the run's thread."""
+    import threading
+
+    from backend import Backend
+    from mapping.stage import MapFusion
+
+    started, events = threading.Event(), []
+    accumulate, optimize = MapFusion.accumulate, Backend.optimize_global
+
+    def spy_accumulate(self, poses):
+        events.append(("fuse", threading.current_thread().name))
+        started.set()
+        return accumulate(self, poses)
+
+    def spy_optimize(self, full_ba=None):
+        if full_ba is None:                                      # the final one
+            events.append(("final optimisation, the odometry map begun", started.wait(timeout=60)))
+        return optimize(self, full_ba)
+
+    monkeypatch.setattr(MapFusion, "accumulate", spy_accumulate)
+    monkeypatch.setattr(Backend, "optimize_global", spy_optimize)
+    cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
+    m = run_sequence(cfg, tiny_bag, tmp_path / "out", progress=False)
+    fused = [name for what, name in events if what == "fuse"]
+    assert ("final optimisation, the odometry map begun", True) in events
+    assert len(fused) == 2 and fused[0].startswith("MapFusion") and fused[1] == "MainThread"
+    assert (tmp_path / "out" / "map.ply").is_file() and (tmp_path / "out" / "map_odometry.ply").is_file()
+    assert m["map"]["slam_points"] > 0 and m["map"]["odometry_points"] > 0
+
+
 def test_the_tracking_process_tracks_the_sequence_handed_to_it(tiny_bag):
     """The run's process opens the sequence and hands it over (`hand_over`): the tracking process
     reads those frames and does not index the bag again; without it, it opens the bag itself."""

@@ -46,7 +46,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = [("track_ms", "track"), ("frontend_flow_ms", "flow"), ("frontend_extract_ms", "extract"),
           ("frontend_match_ms", "match"), ("frontend_depth_ms", "depth"), ("local_ba_total_ms", "local BA"),
-          ("loop_total_ms", "loop"), ("map_insert_ms", "map insert"), ("map_fusion_ms", "map fusion")]
+          ("loop_total_ms", "loop"), ("map_insert_ms", "map insert"), ("map_fusion_ms", "map fusion"),
+          ("final_stage_ms", "final stage")]
 
 
 def forest_slam() -> list[str]:
