@@ -165,11 +165,12 @@ class _Flow:
 
 
 def flow_track(prev_grey: np.ndarray, cur_grey: np.ndarray, uv_prev: np.ndarray, window_px: int, levels: int,
-               fb_max_px: float) -> tuple[np.ndarray, np.ndarray]:
+               fb_max_px: float | None) -> tuple[np.ndarray, np.ndarray]:
     """(M,2) positions in `cur_grey` of points `uv_prev` of `prev_grey` by pyramidal Lucas-Kanade,
-    and (M,) bool: tracked both ways and back within `fb_max_px` of where it started. OpenCV's
-    Lucas-Kanade compares raw intensities (an exposure jump of 1.5x loses half the tracks), so
-    both images are first normalised to the same mean and contrast."""
+    and (M,) bool: tracked both ways and back within `fb_max_px` of where it started (None: no
+    backward pass, only the forward status and the border). OpenCV's Lucas-Kanade compares raw
+    intensities (an exposure jump of 1.5x loses half the tracks), so both images are first
+    normalised to the same mean and contrast."""
     if len(uv_prev) == 0:
         return np.zeros((0, 2), np.float64), np.zeros(0, bool)
     prev_grey, cur_grey = photometric_normalised(prev_grey), photometric_normalised(cur_grey)
@@ -178,13 +179,15 @@ def flow_track(prev_grey: np.ndarray, cur_grey: np.ndarray, uv_prev: np.ndarray,
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-2)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev_grey, cur_grey, p0, None, winSize=(w, w), maxLevel=levels,
                                           criteria=crit)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur_grey, prev_grey, p1, None, winSize=(w, w), maxLevel=levels,
-                                           criteria=crit)
     q = p1.reshape(-1, 2).astype(np.float64)
-    fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
     h, wd = cur_grey.shape[:2]
-    ok = st1.reshape(-1).astype(bool) & st2.reshape(-1).astype(bool) & np.all(np.isfinite(q), axis=1)
-    ok &= (fb <= fb_max_px) & (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= wd - 1) & (q[:, 1] <= h - 1)
+    ok = st1.reshape(-1).astype(bool) & np.all(np.isfinite(q), axis=1)
+    ok &= (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= wd - 1) & (q[:, 1] <= h - 1)
+    if fb_max_px is not None:
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur_grey, prev_grey, p1, None, winSize=(w, w), maxLevel=levels,
+                                               criteria=crit)
+        fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+        ok &= st2.reshape(-1).astype(bool) & (fb <= fb_max_px)
     return q, ok
 
 
@@ -298,7 +301,8 @@ class Tracker(FrameSkipper):
         t0 = time.perf_counter()
         kf, fl, c = self._kf, self._flow, self.cfg
         grey = _grey(frame.left)
-        uv, ok = flow_track(fl.grey, grey, fl.uv, c.flow_window_px, c.flow_levels, c.flow_fb_max_px)
+        uv, ok = flow_track(fl.grey, grey, fl.uv, c.flow_window_px, c.flow_levels,
+                            c.flow_fb_max_px if c.flow_fb_check else None)
         idx, uv = fl.idx[ok], uv[ok]
         if c.refine_tracks and len(idx) and self._kf_grey is not None:
             uv = refine_tracks(self._kf_grey, grey, kf.features.keypoints_uv[idx], uv, c.track_refine_window_px,

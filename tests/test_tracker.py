@@ -539,6 +539,9 @@ def test_flow_follows_a_known_shift_and_drops_tracks_that_do_not_come_back():
     np.testing.assert_allclose(q[:3] - uv[:3], [[3.4, -1.7]] * 3, atol=0.05)
     q0, ok0 = flow_track(a, b, np.zeros((0, 2)), 21, 3, 1.0)
     assert q0.shape == (0, 2) and ok0.shape == (0,)
+    qf, okf = flow_track(a, b, uv, 21, 3, None)         # forward only: the same tracks, the border test alone
+    assert okf[:3].all() and not okf[4]
+    np.testing.assert_array_equal(qf[:3], q[:3])
 
 
 def _exposures(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
