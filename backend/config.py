@@ -64,5 +64,5 @@ class BackendConfig(BaseModel):
     final_ba_iterations: int = Field(20, ge=1)
     # LM stops below this relative error decrease: 5-16 iterations, SLAM ATE the same to 1e-5 m (docs)
     final_ba_relative_tol: float = Field(1e-5, gt=0)
-    # "schur": as local_ba_solver; a chunk of landmarks at a time, a third of GTSAM's time on 56 keyframes (docs)
-    final_ba_solver: Literal["schur", "gtsam"] = "schur"
+    # "auto": Schur up to SCHUR_MAX_KEYFRAMES (400; its dense pose system costs (6K)^3), GTSAM beyond (docs)
+    final_ba_solver: Literal["auto", "schur", "gtsam"] = "auto"

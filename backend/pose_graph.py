@@ -18,6 +18,12 @@ from frontend.geometry import inv_T
 
 log = logging.getLogger(__name__)
 
+# The final BA's Schur solver factors a dense system of 6 rows per keyframe, (6K)^3: 0.02 s an
+# iteration at 189 keyframes, 0.16 s and 46 MB at 400, 2 s and 288 MB at 1000, where GTSAM's sparse
+# elimination grows about linearly (docs/experiments.md); beyond this, "auto" leaves the final BA to
+# GTSAM (the same steps either way).
+SCHUR_MAX_KEYFRAMES = 400
+
 
 @dataclass
 class Loop:
@@ -68,7 +74,7 @@ def full_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], gauge_k
     variable = [k for k in poses if k != gauge_kf]
     extra = [lp.factor(models) for lp in loops]
     new_poses = dict(poses)
-    if cfg.final_ba_solver == "schur":
+    if cfg.final_ba_solver == "schur" or (cfg.final_ba_solver == "auto" and len(poses) <= SCHUR_MAX_KEYFRAMES):
         arrays, obs = ba_arrays(tracks, poses, models, variable, [gauge_kf], landmarks, betweens, extra)
         T, P, e0, e1, iters = levenberg_marquardt(arrays, models.camera, cfg.huber_k, cfg.final_ba_iterations,
                                                   cfg.final_ba_relative_tol)

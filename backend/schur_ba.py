@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from backend.graph import X, Between, FactorModels
 from backend.tracks import Tracks
@@ -263,7 +264,8 @@ def _solve(p: BAArrays, ne: _Normal, lam: float, st: _Structure) -> tuple[np.nda
         Lc = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         return None
-    dp = np.linalg.solve(Lc.T, np.linalg.solve(Lc, rhs))
+    dp = solve_triangular(Lc, solve_triangular(Lc, rhs, lower=True, check_finite=False), lower=True, trans="T",
+                          check_finite=False)
     Udp = np.concatenate([U @ dp[cols] for U, cols in parts]).reshape(N, 3) if parts else np.zeros((0, 3))
     return dp.reshape(K, 6), _backward3(L, zl - Udp)
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import backend.local_ba as local_ba
+import backend.pose_graph as pose_graph
 import backend.schur_ba as schur_ba
 from backend import Backend
 from backend.config import BackendConfig
@@ -124,8 +125,12 @@ def test_the_final_ba_gives_the_same_keyframes_with_either_solver(monkeypatch):
     pts = np.concatenate([landmarks_ahead(T, CAM, 120, rng) for T in poses[::3]])
     fe = [poses[0]] + [perturb(T, rng, 0.05, 1.0) for T in poses[1:]]
     seq = make_sequence(poses, pts, CAM, rng, poses_frontend=fe, pixel_noise=0.5, mono_fraction=0.2)
+    schur_calls = []
+    monkeypatch.setattr(pose_graph, "levenberg_marquardt", lambda *a: schur_calls.append(1) or levenberg_marquardt(*a))
     runs = []
-    for solver in ("gtsam", "schur"):
+    for solver in ("gtsam", "schur", "auto"):
+        if solver == "auto":
+            monkeypatch.setattr(pose_graph, "SCHUR_MAX_KEYFRAMES", 11)       # one fewer than the run's
         be = Backend(BackendConfig(final_ba_solver=solver), CAM)
         for kf in seq.keyframes:
             be.add_keyframe(kf)
@@ -134,7 +139,9 @@ def test_the_final_ba_gives_the_same_keyframes_with_either_solver(monkeypatch):
         graph_only = be.keyframe_poses()
         be.optimize_global(full_ba=True)
         runs.append((graph_only, be.keyframe_poses(), be.landmarks()))
-    (ga, pa, (ia, la)), (gb, pb, (ib, lb)) = runs
+    (ga, pa, (ia, la)), (gb, pb, (ib, lb)), (_, pc, (_, lc)) = runs
+    assert len(schur_calls) == 1                     # the schur run's; auto beyond its limit took GTSAM's
     assert max(np.abs(pa[k] - ga[k]).max() for k in pa) > 1e-4          # the full BA moved the keyframes
     assert max(np.abs(pa[k] - pb[k]).max() for k in pa) < 1e-9
     assert np.array_equal(ia, ib) and len(ia) > 300 and np.abs(la - lb).max() < 1e-8
+    assert all(np.array_equal(pa[k], pc[k]) for k in pa) and np.array_equal(la, lc)
