@@ -156,24 +156,27 @@ class _Anchors:
 @dataclass
 class _Flow:
     """The current keyframe's keypoints followed by optical flow: their indices in the keyframe's
-    features, their positions in the previous frame, and that frame's grey image."""
+    features, their positions in the previous frame, and that frame's grey image normalised for
+    the flow (`photometric_normalised`, once per frame)."""
 
     idx: np.ndarray            # (M,) int64 keyframe keypoint indices (with depth)
-    uv: np.ndarray             # (M,2) float32 positions in `grey`
-    grey: np.ndarray           # previous frame's rectified left image (grey uint8)
+    uv: np.ndarray             # (M,2) float32 positions in `normalised`
+    normalised: np.ndarray     # previous frame's rectified left image, photometric_normalised (uint8)
     best_inliers: int = 0      # most PnP inliers a flow frame had against this keyframe
 
 
 def flow_track(prev_grey: np.ndarray, cur_grey: np.ndarray, uv_prev: np.ndarray, window_px: int, levels: int,
-               fb_max_px: float | None) -> tuple[np.ndarray, np.ndarray]:
+               fb_max_px: float | None, normalised: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(M,2) positions in `cur_grey` of points `uv_prev` of `prev_grey` by pyramidal Lucas-Kanade,
     and (M,) bool: tracked both ways and back within `fb_max_px` of where it started (None: no
     backward pass, only the forward status and the border). OpenCV's Lucas-Kanade compares raw
     intensities (an exposure jump of 1.5x loses half the tracks), so both images are first
-    normalised to the same mean and contrast."""
+    normalised to the same mean and contrast (`photometric_normalised`; `normalised`: the
+    caller has done so)."""
     if len(uv_prev) == 0:
         return np.zeros((0, 2), np.float64), np.zeros(0, bool)
-    prev_grey, cur_grey = photometric_normalised(prev_grey), photometric_normalised(cur_grey)
+    if not normalised:
+        prev_grey, cur_grey = photometric_normalised(prev_grey), photometric_normalised(cur_grey)
     p0 = np.asarray(uv_prev, np.float32).reshape(-1, 1, 2)
     w = int(window_px)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-2)
@@ -301,8 +304,9 @@ class Tracker(FrameSkipper):
         t0 = time.perf_counter()
         kf, fl, c = self._kf, self._flow, self.cfg
         grey = _grey(frame.left)
-        uv, ok = flow_track(fl.grey, grey, fl.uv, c.flow_window_px, c.flow_levels,
-                            c.flow_fb_max_px if c.flow_fb_check else None)
+        normalised = photometric_normalised(grey)      # this frame's, and the next flow frame's previous one
+        uv, ok = flow_track(fl.normalised, normalised, fl.uv, c.flow_window_px, c.flow_levels,
+                            c.flow_fb_max_px if c.flow_fb_check else None, normalised=True)
         idx, uv = fl.idx[ok], uv[ok]
         if c.refine_tracks and len(idx) and self._kf_grey is not None:
             uv = refine_tracks(self._kf_grey, grey, kf.features.keypoints_uv[idx], uv, c.track_refine_window_px,
@@ -329,7 +333,7 @@ class Tracker(FrameSkipper):
         self._update_velocity(T_w_c, frame.stamp)
         self._n_bridged = 0
         self._last = cur
-        self._flow = _Flow(idx[inl], uv[inl].astype(np.float32), grey, fl.best_inliers)
+        self._flow = _Flow(idx[inl], uv[inl].astype(np.float32), normalised, fl.best_inliers)
         return FrameResult(frame.index, frame.stamp, T_w_c.copy(), True, "ok", len(idx), n_inl, ref_kf_id=kf.id,
                            T_kf_c=T_kf_c.copy(), uv_tracked=uv[inl].astype(np.float32))
 
@@ -648,7 +652,8 @@ class Tracker(FrameSkipper):
         self._flow = None
         if cur.grey is not None:
             idx = np.flatnonzero(np.asarray(cur.stereo.valid, bool))
-            self._flow = _Flow(idx, np.asarray(cur.features.keypoints_uv, np.float32)[idx], cur.grey)
+            self._flow = _Flow(idx, np.asarray(cur.features.keypoints_uv, np.float32)[idx],
+                               photometric_normalised(cur.grey))
         return kf
 
     def _update_velocity(self, T_w_c: np.ndarray, stamp: float) -> None:

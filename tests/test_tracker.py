@@ -9,6 +9,7 @@ import pytest
 
 from forestslam.testing.planar_scene import forest_like_scene, small_camera, trajectory
 
+from frontend.anchored import photometric_normalised
 from frontend.config import FeaturesConfig, OdometryConfig, StereoConfig
 from frontend.geometry import fundamental_from_pose, inv_T, pose_error, project, transform_points
 from frontend.mono import MonoTracker
@@ -593,6 +594,10 @@ def test_flow_survives_an_exposure_jump():
     q, ok = flow_track(a, b, uv, 21, 3, 1.0)
     assert ok.all()
     np.testing.assert_allclose(q - uv, np.broadcast_to([3.4, -1.7], uv.shape), atol=0.1)
+    # the tracker normalises each frame once and hands both images in normalised: the same tracks
+    qn, okn = flow_track(photometric_normalised(a), photometric_normalised(b), uv, 21, 3, 1.0, normalised=True)
+    np.testing.assert_array_equal(qn, q)
+    np.testing.assert_array_equal(okn, ok)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, uv.astype(np.float32).reshape(-1, 1, 2), None, winSize=(21, 21),
                                          maxLevel=3)
     raw_err = np.linalg.norm(p1.reshape(-1, 2) - uv - [3.4, -1.7], axis=1)
