@@ -64,7 +64,9 @@ class OdometryConfig(_Strict):
     between_keyframes: Literal["flow", "match"] = "flow"
     flow_window_px: int = Field(21, ge=5)    # pyramidal LK window between consecutive frames (odd)
     flow_levels: int = Field(3, ge=0)        # pyramid levels above the full image
-    flow_fb_check: bool = True  # track back too: half the flow's time; without, SLAM ATE -9 to +15 % (docs)
+    # track back too (half the flow's time); None: the front end's choice, off for orb+bf (no gain
+    # over ten sequences), on for the learned ones (without it -9 to +15 % SLAM ATE: docs)
+    flow_fb_check: bool | None = None
     flow_fb_max_px: float = Field(1.0, gt=0)  # forward-backward disagreement above this: track dropped
     frame_interval: int = Field(1, ge=1)    # process every k-th frame (the original system: frame_interval mode, k per sequence)
     pnp_backend: Literal["opencv", "pycolmap"] = "opencv"

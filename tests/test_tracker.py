@@ -39,6 +39,7 @@ class CountingFrontend:
 
         self.fe = create_frontend(FeaturesConfig(name="orb+bf", max_keypoints=max_keypoints))
         self.descriptor_kind = self.fe.descriptor_kind
+        self.flow_fb_check = self.fe.flow_fb_check
         self.n_extract = 0
         self.n_pair = 0
 
@@ -80,6 +81,22 @@ def test_keyframe_tracking_recovers_the_motion(sequence, between):
     assert [k.id for k in kfs] == list(range(len(kfs)))
     # match: one extraction per frame, never again; flow: only the keyframes are extracted
     assert fe.n_extract == (N if between == "match" else len(kfs)) and fe.n_pair == 0
+
+
+def test_the_flow_backward_check_is_the_front_ends_unless_set(sequence):
+    """odometry.flow_fb_check None: orb+bf tracks without the backward pass, a learned front end
+    with it; set, it wins. With the backward pass the orb+bf tracker still follows the motion."""
+    from frontend.features.lightglue import AlikedLightGlue
+
+    assert AlikedLightGlue.flow_fb_check is True and CountingFrontend().fe.flow_fb_check is False
+    assert Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig()).flow_fb_check is False
+    assert Tracker(object(), CAM, StereoConfig(), OdometryConfig()).flow_fb_check is True
+    frames, gt = sequence
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(flow_fb_check=True))
+    assert tr.flow_fb_check is True
+    results = _run(tr, frames)
+    assert [r.status for r in results] == ["init"] + ["ok"] * (N - 1)
+    assert max(pose_error(g, r.T_w_c)[0] for g, r in zip(gt, results)) < 0.06
 
 
 @pytest.mark.parametrize("gate_px,between", [(0.0, "match"), (3.0, "match"), (3.0, "flow")])

@@ -105,6 +105,7 @@ class FeatureFrontend:
     batchable: ClassVar[bool] = False          # can _detect take both images of a pair at once
     uses_torch: ClassVar[bool] = True
     color: ClassVar[str] = "grey"              # the image the detector wants: "grey" | "rgb"
+    flow_fb_check: ClassVar[bool] = True       # the tracker's flow checked backwards (odometry.flow_fb_check: None)
 
     def __init__(self, name: str, conf: dict[str, Any], device: str) -> None:
         self.name = name
