@@ -19,7 +19,7 @@ class OrbBruteForce(FeatureFrontend):
     batchable = False
     uses_torch = False
     color = "grey"
-    flow_fb_check = False      # without: SLAM ATE -15..+3 % over ten sequences, its tracker a fifth faster
+    flow_fb_check = False      # without: SLAM ATE -15..+2.5 % over ten sequences, its tracker a fifth faster
     default_conf = {
         "max_keypoints": 1024,
         "scale_factor": 1.2,
