@@ -603,13 +603,18 @@ def _start_odometry_map(pool: ThreadPoolExecutor, cfg: Config, st: Stages, state
     poses = dict(state.kf_odometry)
 
     def fuse():
-        from mapping.fusion import finish_map
-
         acc = st.map_fusion.accumulate(poses)
-        centres = np.stack([T[:3, 3] for T in poses.values()]) if poses else None
-        return finish_map(acc, cfg.mapping, centres, st.map_fusion.builder.stats)
+        return _finish_map(cfg, acc, poses, st.map_fusion.builder.stats)
 
     return pool.submit(fuse)
+
+
+def _finish_map(cfg: Config, acc, kf_poses: dict[int, np.ndarray], stats=None):
+    """`mapping.fusion.finish_map` of `acc`, with the camera centres of these keyframe poses."""
+    from mapping.fusion import finish_map
+
+    centres = np.stack([T[:3, 3] for T in kf_poses.values()]) if kf_poses else None
+    return finish_map(acc, cfg.mapping, centres, stats)
 
 
 def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[str, dict[int, np.ndarray]],
@@ -617,8 +622,6 @@ def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[s
     """The maps of the best and the odometry-only trajectories: the stereo keyframe clouds with
     each trajectory's keyframe poses, and/or every LiDAR sweep de-skewed with that trajectory
     (one pass over the bag for both). `odometry_map`: that map, fused already (`_start_odometry_map`)."""
-    from mapping.fusion import finish_map
-
     names = [best] + (["odometry"] if best != "odometry" else [])
     fused = FusedMaps({}, {n: cam_traj[n] for n in names}, {n: kf_poses_by_name[n] for n in names},
                       {"source": "lidar" if st.map_fusion is None else
@@ -648,9 +651,7 @@ def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[s
     for name in names:
         if name in fused.maps:
             continue
-        kf = fused.keyframe_poses[name]
-        centres = np.stack([T[:3, 3] for T in kf.values()]) if kf else None
-        fused.maps[name] = finish_map(accs[name], cfg.mapping, centres, stats.get(name))
+        fused.maps[name] = _finish_map(cfg, accs[name], fused.keyframe_poses[name], stats.get(name))
     fused.maps = {name: fused.maps[name] for name in names}     # best first
     return fused
 
