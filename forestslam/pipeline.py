@@ -389,9 +389,10 @@ def build_stages(cfg: Config, fe, camera, lidar: tuple[np.ndarray | None, str | 
 
         st.tracking = MonoTracker(fe, camera.K, cfg.odometry)
     if stereo_mode and cfg.backend.enabled:
-        from backend import Backend
+        from backend import Backend, schur_kernels
 
         st.local_mapping = Backend(cfg.backend, camera)
+        schur_kernels.load()        # the BAs' compiled loops now, not at the first keyframe (numba: about 0.3 s)
         if cfg.loop.enabled:
             from loop.closer import LoopCloser
 

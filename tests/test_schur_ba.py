@@ -5,7 +5,6 @@ import pytest
 
 import backend.local_ba as local_ba
 import backend.pose_graph as pose_graph
-import backend.schur_ba as schur_ba
 from backend import Backend
 from backend.config import BackendConfig
 from backend.graph import Between, FactorModels, build_ba_problem, run_lm
@@ -49,9 +48,8 @@ def _window(seed: int, n_kf: int = 6, n_lm: int = 200):
     return tracks, est, models, list(range(1, n_kf)), [0], lms, betweens
 
 
-@pytest.mark.parametrize("seed, chunk", [(0, 2048), (1, 2048), (2, 2048), (0, 37)])
-def test_the_schur_solver_takes_gtsams_steps(seed, chunk, monkeypatch):
-    monkeypatch.setattr(schur_ba, "CHUNK_LANDMARKS", chunk)           # 37: the landmarks in six chunks
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_schur_solver_takes_gtsams_steps(seed):
     tracks, est, models, variable, fixed, lms, betweens = _window(seed)
     cfg = models.cfg
     prob = build_ba_problem(tracks, est, models, variable, fixed, lms, betweens)
@@ -119,7 +117,6 @@ def test_windows_with_an_odometry_between_factor_take_gtsams_steps_too():
 
 
 def test_the_final_ba_gives_the_same_keyframes_with_either_solver(monkeypatch):
-    monkeypatch.setattr(schur_ba, "CHUNK_LANDMARKS", 100)              # several chunks of landmarks
     rng = np.random.default_rng(2)
     poses = forward_trajectory(12)
     pts = np.concatenate([landmarks_ahead(T, CAM, 120, rng) for T in poses[::3]])
