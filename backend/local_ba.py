@@ -117,13 +117,8 @@ def local_bundle_adjustment(tracks: Tracks, poses: dict[int, np.ndarray], window
     """Optimise the poses of `window` (except the gauge keyframe) and their landmarks in place."""
     cfg = models.cfg
     window_set = set(window)
-    local_lms: set[int] = set()
-    touched: set[int] = set()
-    for k in window:
-        for lm in tracks.landmarks_of_keyframe(k):
-            touched.add(lm)
-            if usable_landmark(tracks, lm):
-                local_lms.add(lm)
+    touched = {lm for k in window for lm in tracks.landmarks_of_keyframe(k)}
+    local_lms = {lm for lm in touched if usable_landmark(tracks, lm)}
     fixed: set[int] = set()
     for lm in local_lms:
         fixed.update(tracks.observations(lm))

@@ -65,6 +65,7 @@ def ba_arrays(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels
     k_index = {k: i for i, k in enumerate(kfs)}
     use_mono = models.cfg.use_mono_observations
     sigma = models.cfg.pixel_sigma
+    right_sigma = {k: models.right_sigma(k) for k in kfs}
     obs, rows, lm_rows = [], [], []
     for j, lm in enumerate(landmarks):
         for kf_id, o in tracks.observations(lm).items():
@@ -72,7 +73,7 @@ def ba_arrays(tracks: Tracks, poses: dict[int, np.ndarray], models: FactorModels
                 continue
             obs.append((lm, kf_id))
             lm_rows.append(j)
-            rows.append((o.uL, o.uR, o.v, models.right_sigma(kf_id) if o.is_stereo else sigma))
+            rows.append((o.uL, o.uR, o.v, right_sigma[kf_id] if o.is_stereo else sigma))
     a = np.array(rows, float).reshape(-1, 4)
     sig = np.full((len(a), 3), sigma)
     sig[:, 1] = a[:, 3]
