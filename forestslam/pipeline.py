@@ -177,9 +177,10 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
         if record is not None:
             _check_record_path(Path(record), overwrite)
         lidar_request(cfg, seq)     # a LiDAR map asked for without its topic or extrinsic fails here
-        # LoopClosing's matcher: the tracking process's front end when there is one (this process then
-        # loads no network), else the front end here, which tracks too
-        fe = _make_frontend(cfg) if tracking is None else tracking.matcher()
+        # LoopClosing's matcher: the tracking process's front end when it runs a network (this process
+        # then loads none), else one here (without a network, orb+bf: no wait for a process busy
+        # tracking), which also tracks when there is no tracking process
+        fe = tracking.matcher() if tracking is not None and _matches_remotely(cfg) else _make_frontend(cfg)
         if atomic:
             check_output_folder(out, overwrite)
 
@@ -328,6 +329,13 @@ def check_tracking_health(stats: dict[str, Any], n_frames: int, n_failed: int, c
     if n_failed > limit * n_frames:
         raise UserError(f"{bag}: tracking failed on {n_failed} of {n_frames} frames ({100.0 * n_failed / n_frames:.0f} %, "
                         f"more than odometry.max_failed_fraction = {limit:g}); the trajectory is not usable")
+
+
+def _matches_remotely(cfg: Config) -> bool:
+    """In a concurrent run, does LoopClosing match in the tracking process (a front end with a network)?"""
+    from frontend.features import uses_torch
+
+    return uses_torch(cfg.features.name)
 
 
 def _make_frontend(cfg: Config):
@@ -712,8 +720,8 @@ def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None,
     writer = None if record is None else RecordWriter(record, cfg.loop.store_float16)
     try:
         if tracking is not None:
-            log.info("Tracking runs in its own process, ahead of the other stages, and matches for LoopClosing "
-                     "there (concurrent: false for one process)")
+            log.info("Tracking runs in its own process, ahead of the other stages%s (concurrent: false for one "
+                     "process)", ", and matches for LoopClosing there" if _matches_remotely(cfg) else "")
             _track_sequence(seq, st, state, tracking, progress, recorder, writer)
             tracking_stats = dict(tracking.summary.stats)
             seq.stats.update(tracking.summary.sequence_stats)

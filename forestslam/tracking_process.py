@@ -12,9 +12,11 @@ sends its results through a bounded queue (a slow back end holds tracking back i
 filling memory); its log records go to the run's log through the same queue. Errors in it (a
 corrupt bag) are raised again in the run's process, as they were.
 
-LoopClosing's feature matching is done here too, on request (`RemoteMatcher`, answered between
-frames by the front end that tracks): the networks are loaded once, in this process, and the
-run's process never imports torch (a second copy of torch and the networks was 0.8 GB).
+A front end with a network does LoopClosing's feature matching here too, on request
+(`RemoteMatcher`, answered between frames by the front end that tracks): the networks are loaded
+once, in this process, and the run's process never imports torch (a second copy of torch and the
+networks was 0.8 GB). One without (orb+bf) matches in the run's process, which then never waits
+for a frame to be tracked before its answer.
 
 The process's OpenMP threads (torch's) sleep when idle instead of spinning (`OMP_WAIT_POLICY`
 PASSIVE, unless the environment sets it): a spinning thread takes a core from the back end's

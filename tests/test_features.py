@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from frontend.config import FeaturesConfig
-from frontend.features import FeatureFrontendError, available, create_frontend, register
+from frontend.features import FeatureFrontendError, available, create_frontend, register, uses_torch
 from forestslam.testing.textures import SHIFT, shifted_crops, textured_rgb
 from frontend.features.base import FeatureFrontend, RawFeatures, rescale_keypoints, resize_long_side
 from frontend.types import Features, Matches
@@ -38,6 +38,14 @@ def test_registry_names_and_errors():
     from frontend.weights import WeightsMissingError
 
     assert issubclass(WeightsMissingError, user_error_types()) and issubclass(FeatureFrontendError, user_error_types())
+
+
+def test_only_orb_runs_without_a_network():
+    # a concurrent run's LoopClosing matches in the tracking process for a front end with a network
+    assert not uses_torch("orb+bf")
+    assert all(uses_torch(n) for n in ("aliked+lightglue", "disk+lightglue", "superpoint+superglue"))
+    with pytest.raises(FeatureFrontendError, match="unknown feature front end"):
+        uses_torch("nope")
 
 
 def test_register_adds_a_front_end_with_default_settings():

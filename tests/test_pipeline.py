@@ -65,7 +65,8 @@ def test_sequential_mode_gives_the_concurrent_runs_results_to_the_last_digit(run
     # the default run tracks in a process of its own; --sequential runs every stage in this one
     out, metrics = run
     assert "Tracking runs in its own process" in (out / "run.log").read_text()
-    assert "matches for LoopClosing there" in (out / "run.log").read_text()
+    # orb+bf runs no network: LoopClosing matches in the run's process (a learned front end's in the tracker's)
+    assert "matches for LoopClosing there" not in (out / "run.log").read_text()
     assert "frame 0: initialised" in (out / "run.log").read_text()        # the tracker's log reaches run.log
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800",
                                                       "eval.compare_ba=true", "mapping.view_interval=4",

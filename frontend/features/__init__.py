@@ -70,6 +70,11 @@ def descriptor_kind(name: str) -> str:
     return _entry(name).load().descriptor_kind
 
 
+def uses_torch(name: str) -> bool:
+    """Does front end `name` run a network (its class is imported, no network loaded)?"""
+    return getattr(_entry(name).load(), "uses_torch", True)
+
+
 def _entry(name: str) -> _Entry:
     try:
         return _REGISTRY[name]
