@@ -120,7 +120,7 @@ def track_frames(cfg, seq, tracker) -> Iterator[Tracked]:
             release()
         read_at = time.monotonic()
         t0 = time.perf_counter()
-        frame = calib.rectify(apply_degradation(frame, cfg.degradation))
+        frame = calib.rectify(apply_degradation(frame, cfg.degradation), right_on_demand=True)
         t1 = time.perf_counter()
         res = tracker.track(frame)
         t2 = time.perf_counter()

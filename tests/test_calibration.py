@@ -1,5 +1,6 @@
 """Stereo calibration and rectification on the BotanicGarden RGB pair."""
 
+import pickle
 from pathlib import Path
 
 import cv2
@@ -57,6 +58,21 @@ def test_rectified_camera_baseline_and_image_maps(calib):
     ys, xs = np.nonzero(fr.left[..., 0] > 128)
     expected = calib.rectify_points_left(uv_raw)[0]
     assert abs(xs.mean() - expected[0]) < 1.0 and abs(ys.mean() - expected[1]) < 1.0
+
+
+def test_a_right_image_on_demand_is_the_eager_one_made_once(calib, monkeypatch):
+    rng = np.random.default_rng(1)
+    left, right = (rng.integers(0, 256, (600, 960, 3), dtype=np.uint8) for _ in range(2))
+    eager = calib.rectify(StereoFrame(4, 0.4, left, right))
+    remaps = []
+    real_remap = cv2.remap
+    monkeypatch.setattr(cv2, "remap", lambda *a, **k: remaps.append(1) or real_remap(*a, **k))
+    lazy = calib.rectify(StereoFrame(4, 0.4, left, right), right_on_demand=True)
+    assert len(remaps) == 1 and lazy.rectified and np.array_equal(lazy.left, eager.left)   # the left one only
+    assert np.array_equal(lazy.right, eager.right) and lazy.right is lazy.right and len(remaps) == 2
+    back = pickle.loads(pickle.dumps(lazy))                    # e.g. through the tracking process's queue
+    assert type(back) is StereoFrame and np.array_equal(back.left, eager.left) and np.array_equal(back.right, eager.right)
+    assert (back.index, back.stamp, back.rectified) == (4, 0.4, True)
 
 
 def test_image_size_mismatch_names_both_sizes(calib):

@@ -18,6 +18,30 @@ from frontend.geometry import inv_T, make_T
 from frontend.types import StereoCamera, StereoFrame
 
 
+class _RightOnDemand(StereoFrame):
+    """A rectified StereoFrame whose right image is made (`make_right()`) when first read; pickled
+    as a plain StereoFrame with it."""
+
+    def __init__(self, index: int, stamp: float, left: np.ndarray, make_right) -> None:
+        self._make_right = make_right
+        self._right: np.ndarray | None = None
+        super().__init__(index, stamp, left, None, rectified=True)
+
+    @property
+    def right(self) -> np.ndarray:
+        if self._make_right is not None:
+            self._right, self._make_right = self._make_right(), None
+        return self._right
+
+    @right.setter
+    def right(self, value: np.ndarray | None) -> None:
+        if value is not None:              # (StereoFrame's __init__ sets None: it stays on demand)
+            self._right, self._make_right = value, None
+
+    def __reduce__(self):
+        return StereoFrame, (self.index, self.stamp, self.left, self.right, True)
+
+
 class CalibrationError(ValueError):
     pass
 
@@ -127,7 +151,9 @@ class StereoCalibration:
                 f"{source}: image size {w}x{h} differs from the calibration's {self.image_size[0]}x"
                 f"{self.image_size[1]}; use the calibration of these images (or scale it)")
 
-    def rectify(self, frame: StereoFrame) -> StereoFrame:
+    def rectify(self, frame: StereoFrame, right_on_demand: bool = False) -> StereoFrame:
+        """The rectified pair; `right_on_demand`: the right image remapped when first read (the
+        tracker follows most frames by flow in the left image alone)."""
         if frame.rectified:
             return frame
         self.check_image_size(frame.left, f"frame {frame.index} left")
@@ -135,8 +161,10 @@ class StereoCalibration:
         self._compute()
         (l1, l2), (r1, r2) = self._maps
         left = cv2.remap(frame.left, l1, l2, cv2.INTER_LINEAR)
-        right = cv2.remap(frame.right, r1, r2, cv2.INTER_LINEAR)
-        return StereoFrame(frame.index, frame.stamp, left, right, rectified=True)
+        raw_right = frame.right
+        if right_on_demand:
+            return _RightOnDemand(frame.index, frame.stamp, left, lambda: cv2.remap(raw_right, r1, r2, cv2.INTER_LINEAR))
+        return StereoFrame(frame.index, frame.stamp, left, cv2.remap(raw_right, r1, r2, cv2.INTER_LINEAR), rectified=True)
 
     def rectify_points_left(self, uv: np.ndarray) -> np.ndarray:
         """Raw (distorted) left pixels to rectified left pixels."""
