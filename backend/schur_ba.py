@@ -171,7 +171,8 @@ def _solve(p: BAArrays, lin: _Linearization, lam: float, starts: np.ndarray
 def _linear_error(p: BAArrays, lin: _Linearization, dp: np.ndarray, dl: np.ndarray) -> float:
     """0.5 |A dx - b|^2 of the undamped linearization."""
     r_pf = lin.A_pf @ dp.reshape(-1) - lin.b_pf
-    return 0.5 * (kernels.linear_error(lin.A_pose, lin.A_lm, lin.b, p.kf, p.lm, dp.reshape(-1), dl) + float(r_pf @ r_pf))
+    rows = kernels.linear_error(lin.A_pose, lin.A_lm, lin.b, p.kf, p.lm, dp.reshape(-1), dl)
+    return 0.5 * (rows + float(r_pf @ r_pf))
 
 
 def _retract(T: np.ndarray, P: np.ndarray, dp: np.ndarray, dl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -71,7 +71,8 @@ def test_a_right_image_on_demand_is_the_eager_one_made_once(calib, monkeypatch):
     assert len(remaps) == 1 and lazy.rectified and np.array_equal(lazy.left, eager.left)   # the left one only
     assert np.array_equal(lazy.right, eager.right) and lazy.right is lazy.right and len(remaps) == 2
     back = pickle.loads(pickle.dumps(lazy))                    # e.g. through the tracking process's queue
-    assert type(back) is StereoFrame and np.array_equal(back.left, eager.left) and np.array_equal(back.right, eager.right)
+    assert type(back) is StereoFrame
+    assert np.array_equal(back.left, eager.left) and np.array_equal(back.right, eager.right)
     assert (back.index, back.stamp, back.rectified) == (4, 0.4, True)
 
 

@@ -162,9 +162,13 @@ class StereoCalibration:
         (l1, l2), (r1, r2) = self._maps
         left = cv2.remap(frame.left, l1, l2, cv2.INTER_LINEAR)
         raw_right = frame.right
+
+        def right() -> np.ndarray:
+            return cv2.remap(raw_right, r1, r2, cv2.INTER_LINEAR)
+
         if right_on_demand:
-            return _RightOnDemand(frame.index, frame.stamp, left, lambda: cv2.remap(raw_right, r1, r2, cv2.INTER_LINEAR))
-        return StereoFrame(frame.index, frame.stamp, left, cv2.remap(raw_right, r1, r2, cv2.INTER_LINEAR), rectified=True)
+            return _RightOnDemand(frame.index, frame.stamp, left, right)
+        return StereoFrame(frame.index, frame.stamp, left, right(), rectified=True)
 
     def rectify_points_left(self, uv: np.ndarray) -> np.ndarray:
         """Raw (distorted) left pixels to rectified left pixels."""
