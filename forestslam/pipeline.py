@@ -400,7 +400,8 @@ def build_stages(cfg: Config, fe, camera, lidar: tuple[np.ndarray | None, str | 
         from backend import Backend, schur_kernels
 
         st.local_mapping = Backend(cfg.backend, camera)
-        schur_kernels.load()        # the BAs' compiled loops now, not at the first keyframe (numba: about 0.3 s)
+        if cfg.backend.local_ba_solver == "schur" or cfg.backend.final_ba_solver != "gtsam":
+            schur_kernels.load()    # the BAs' compiled loops now, not at the first keyframe (numba: about 0.3 s)
         if cfg.loop.enabled:
             from loop.closer import LoopCloser
 
