@@ -30,8 +30,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-
-from scipy.stats import chi2 as chi2_dist
+from scipy import special
 
 from backend.graph import L, X, Between, FactorModels, build_ba_problem, observation_chi2, reprojection_chi2, run_lm
 from backend.schur_ba import ba_arrays, levenberg_marquardt
@@ -70,6 +69,18 @@ def usable_landmark(tracks: Tracks, lm: int) -> bool:
     return tracks.n_obs(lm) >= 2 and tracks.has_stereo(lm)
 
 
+def chi2_median(dof: np.ndarray) -> np.ndarray:
+    """The chi-square distribution's median for `dof` degrees of freedom: scipy.stats.chi2.median's
+    own formula (its `_ppf` at 0.5), without importing scipy.stats (half a second at startup)."""
+    return 2 * special.gammaincinv(np.asarray(dof) / 2, 0.5)
+
+
+def chi2_isf(p: float, dof: np.ndarray) -> np.ndarray:
+    """The chi-square value exceeded with probability `p` at `dof` degrees of freedom:
+    scipy.stats.chi2.isf's own formula (its `_isf`)."""
+    return special.chdtri(dof, p)
+
+
 def dynamic_landmarks(obs: list[tuple[int, int]], chi2: np.ndarray, stereo: np.ndarray, p_value: float,
                       min_observations: int = 3) -> list[int]:
     """Landmarks whose observations (`obs` rows of (landmark, kf), non-robust `chi2`, `stereo`
@@ -83,7 +94,7 @@ def dynamic_landmarks(obs: list[tuple[int, int]], chi2: np.ndarray, stereo: np.n
         return []
     lms = np.fromiter((lm for lm, _ in obs), np.int64, len(obs))
     finite = np.isfinite(chi2)
-    ratio = chi2[finite] / chi2_dist.median(np.where(stereo[finite], 3, 2))
+    ratio = chi2[finite] / chi2_median(np.where(stereo[finite], 3, 2))
     if len(ratio):
         chi2 = chi2 / max(1.0, float(np.median(ratio)))
     ids, inv = np.unique(lms, return_inverse=True)
@@ -92,7 +103,7 @@ def dynamic_landmarks(obs: list[tuple[int, int]], chi2: np.ndarray, stereo: np.n
     count = np.bincount(inv, weights=finite.astype(float), minlength=len(ids))
     test = (count >= min_observations) & (dof > 0)
     bad = np.zeros(len(ids), bool)
-    bad[test] = total[test] > chi2_dist.isf(p_value, dof[test])
+    bad[test] = total[test] > chi2_isf(p_value, dof[test])
     return [int(i) for i in ids[bad]]
 
 

@@ -256,6 +256,19 @@ def test_a_second_lm_pass_follows_gross_outliers_not_the_noise_tail():
     assert sum(s.passes == 2 for s in stats) >= len(stats) // 2
 
 
+def test_chi_square_quantiles_are_scipy_stats_own_values():
+    from scipy.stats import chi2
+
+    from backend.local_ba import chi2_isf, chi2_median
+
+    dof = np.arange(1, 2000)
+    assert np.array_equal(chi2_median(dof), chi2.median(dof))
+    assert np.array_equal(chi2_median(np.array([3, 2, 2, 3])), chi2.median(np.array([3, 2, 2, 3])))
+    for p in (1e-6, 1e-3, 0.05, 0.5):
+        assert np.array_equal(chi2_isf(p, dof.astype(float)), chi2.isf(p, dof.astype(float)))
+    assert len(chi2_median(np.zeros(0, int))) == 0
+
+
 def test_swaying_landmarks_are_removed_whole_and_counted(monkeypatch):
     # 15 % of the landmarks oscillate 10 cm about their place (leaves in the wind): the landmarks
     # the dynamic test removes are nearly all moving ones, and a static scene loses (almost) none
