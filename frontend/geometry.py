@@ -7,7 +7,14 @@ camera frames are OpenCV (x right, y down, z forward).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+
+def _rotation():
+    """scipy's Rotation, imported when first needed: the tracking process never needs it, and the
+    import (scipy.spatial) is a quarter of a second of its startup."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -64,11 +71,11 @@ def back_project(K: np.ndarray, uv: np.ndarray, depth: np.ndarray) -> np.ndarray
 
 
 def quat_xyzw_to_R(q: np.ndarray) -> np.ndarray:
-    return Rotation.from_quat(np.asarray(q, dtype=float)).as_matrix()
+    return _rotation().from_quat(np.asarray(q, dtype=float)).as_matrix()
 
 
 def R_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
+    return _rotation().from_matrix(np.asarray(R, dtype=float)).as_quat()
 
 
 def T_from_tum_row(row: np.ndarray) -> np.ndarray:
@@ -111,6 +118,7 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, t: np.ndarray) -> t
     k = np.clip(np.searchsorted(stamps, t, side="right"), 1, len(stamps) - 1)
     t0, t1 = stamps[k - 1], stamps[k]
     a = np.clip(np.where(t1 > t0, (t - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0), 0.0, 1.0)
+    Rotation = _rotation()
     r0 = Rotation.from_matrix(poses[k - 1, :3, :3])
     rel = (r0.inv() * Rotation.from_matrix(poses[k, :3, :3])).as_rotvec()
     out[:, :3, :3] = (r0 * Rotation.from_rotvec(rel * a[:, None])).as_matrix()

@@ -42,7 +42,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from frontend.anchored import disparity_planes, photometric_normalised, plane_affines, track_patches, track_warped
 from frontend.config import OdometryConfig, StereoConfig
@@ -71,6 +70,8 @@ def thumbnail(image: np.ndarray, factor: int = 4) -> np.ndarray:
 
 def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
     """The relative motion T repeated `factor` times (rotation vector and translation scaled)."""
+    from scipy.spatial.transform import Rotation      # here: a bridged frame is rare, scipy's import is not cheap
+
     rv = Rotation.from_matrix(T[:3, :3]).as_rotvec() * factor
     return make_T(Rotation.from_rotvec(rv).as_matrix(), T[:3, 3] * factor)
 
