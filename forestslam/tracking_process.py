@@ -306,11 +306,25 @@ def _worker(cfg_dict: dict[str, Any], bag: str, calibration, log_level: int, q, 
         server.put(q, ("end", TrackingSummary(dict(tracker.stats), dict(seq.stats), dict(seq.metadata))))
         server.serve_until_stopped()
     except _Stopped:
-        return
+        pass
     except BaseException as e:        # noqa: BLE001 - everything goes back to the run's process
         e = _picklable(e)
         replies.put(("error", -1, e))  # a matcher waiting for an answer gets the error too
         q.put(("error", e, traceback.format_exc()))
+        return
+    _exit_now(q, replies)
+
+
+def _exit_now(*queues) -> None:
+    """End this process at once, once what it put on `queues` has gone down their pipes and its
+    output is flushed: the interpreter's own shutdown (freeing every module, OpenCV's and numba's
+    among them) took about half a second, which the run's process spent waiting in `stop`."""
+    for q in queues:
+        q.close()
+        q.join_thread()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 class TrackingProcess:
