@@ -32,7 +32,7 @@ class RunTimings:
     total_s: float
     fps: float                                # tracked frames per second of the whole run
     local_ba_first_last: LocalBAFirstLast | None = None
-    # from the run's start to the fused map (the startup, tracking, local BA, loops, the final
+    # from the run's start (the sequence's opening) to the fused map (the startup, tracking, local BA, loops, the final
     # optimisation, map fusion): what a user without ground truth waits for; the rest is evaluation
     slam_s: float | None = None
     slam_fps: float | None = None

@@ -89,7 +89,7 @@ class RunState:
     timings: dict[str, list[float]] = field(default_factory=dict)
     loops: list[dict[str, Any]] = field(default_factory=list)
     tracking_rss_mb: float = 0.0            # memory of both processes while tracking (concurrent runs)
-    # time.monotonic() at the run's start, when Tracking had read its first frame, and when the last
+    # time.monotonic() at the run's start (the sequence's opening), when Tracking had read its first frame, and when the last
     # frame had been through every stage (LocalMapping, LoopClosing, MapFusion's insertion); None in a replay
     started_at: float | None = None
     first_read_at: float | None = None
@@ -168,6 +168,8 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
             from forestslam.tracking_process import TrackingProcess
 
             tracking = stack.enter_context(TrackingProcess(cfg, bag, calib))
+        # the run's clock starts here, at the sequence's opening (as the ORB-SLAM3 peer's does)
+        clock = (time.perf_counter(), time.monotonic())
         seq = open_sequence(bag, cfg.dataset, calibration=calib)
         if seq.calibration is None:
             raise UserError(f"{bag}: no calibration: give --calib FILE, a `calibration:` section in the config, "
@@ -186,7 +188,7 @@ def run_sequence(cfg: Config, bag: str | os.PathLike, out: str | os.PathLike, *,
 
         def body(folder: Path) -> dict[str, Any]:
             return _run(cfg, seq, fe, bag, folder, progress, _inside(rerun, out, folder), _inside(record, out, folder),
-                        tracking)
+                        tracking, clock)
 
         if not atomic:
             return _run_logged(cfg, out, out, body)
@@ -702,10 +704,10 @@ def _map_range(cfg: Config, st: Stages, camera) -> float:
 
 
 def _run(cfg: Config, seq, fe, bag: Path, out: Path, progress: bool, rerun=None, record=None,
-         tracking=None) -> dict[str, Any]:
-    """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here)."""
-    t_start = time.perf_counter()
-    started_at = time.monotonic()
+         tracking=None, clock: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The run in `out`; `tracking`: a started TrackingProcess (else Tracking runs here);
+    `clock`: (time.perf_counter(), time.monotonic()) when the run began (None: now)."""
+    t_start, started_at = clock if clock is not None else (time.perf_counter(), time.monotonic())
     calib = seq.calibration
     camera = calib.rectified_camera
     log.info("sequence %s: %d stereo pairs, %dx%d, features %s, mode %s", bag, len(seq), camera.width,

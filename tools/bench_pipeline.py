@@ -3,12 +3,12 @@
 `forest-slam run` (loop closing and mapping on) on a rendered forest sequence, then frames/s,
 the real-time factor (frames/s over the camera rate), per-stage milliseconds (median / p95),
 peak memory and the ATE of every trajectory. SLAM frames/s (and the real-time factor) count
-from the run's start to the fused map: the startup (the tracking process's imports, networks
-and sequence; startup s), tracking with local BA, loop closing and map insertion beside it
-(tracking frames/s: from the first frame read to the last frame through every stage), the final
-optimisation and map fusion; whole-run frames/s also count what follows (evaluation against the
-ground truth, the map's comparison with the scan, plots, the report); wall s is the command's
-whole wall-clock time (Python's imports and the networks' loading included). The BA-only
+from the run's start (the sequence's opening, as the peer's) to the fused map: the startup (the
+sequence and the tracking process's imports and networks; startup s), tracking with local BA,
+loop closing and map insertion beside it (tracking frames/s: from the first frame read to the
+last frame through every stage), the final optimisation and map fusion; whole-run frames/s
+also count what follows (evaluation against the ground truth, the map's comparison with the
+scan, plots, the report); wall s is the command's whole wall-clock time (Python's imports and the networks' loading included). The BA-only
 trajectory is computed only with --set eval.compare_ba=true (it runs a second back end).
 
     .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
