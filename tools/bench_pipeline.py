@@ -8,8 +8,9 @@ sequence and the tracking process's imports and networks; startup s), tracking w
 loop closing and map insertion beside it (tracking frames/s: from the first frame read to the
 last frame through every stage), the final optimisation and map fusion; whole-run frames/s
 also count what follows (evaluation against the ground truth, the map's comparison with the
-scan, plots, the report); wall s is the command's whole wall-clock time (Python's imports and the networks' loading included). The BA-only
-trajectory is computed only with --set eval.compare_ba=true (it runs a second back end).
+scan, plots, the report); wall s is the command's whole wall-clock time (Python's imports and
+the networks' loading included). The BA-only trajectory is computed only with --set
+eval.compare_ba=true (it runs a second back end).
 
     .venv/bin/python tools/bench_pipeline.py                                  # aliked+lightglue, 480x300, loop 400
     .venv/bin/python tools/bench_pipeline.py --features orb+bf aliked+lightglue --scales 0.5 1.0
