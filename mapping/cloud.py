@@ -13,9 +13,10 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from frontend.geometry import back_project, inv_T, transform_points
+from frontend.geometry import back_project, inv_T
 from frontend.types import DenseCloud, StereoCamera
 from mapping.config import MappingConfig
+from mapping.fusion_kernels import add_agreeing_view
 from mapping.voxel import voxel_downsample
 
 _TEXTURE_WINDOW = 5  # pixels, side of the window of the local grey-level std
@@ -189,38 +190,6 @@ def depth_view(left_rgb: np.ndarray, disparity: np.ndarray, T_w_c: np.ndarray, c
                      np.asarray(left_rgb) if keep_image else None)
 
 
-def _sample_bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray, cols: int = 1024) -> np.ndarray:
-    """(N,) bilinear samples of a float32 image at (u, v); NaN outside it or next to a NaN pixel.
-    The coordinates go to cv2.remap as rows of `cols` (it takes maps under 32767 pixels a side)."""
-    n = len(u)
-    rows = max(1, -(-n // cols))
-    pad = rows * cols - n
-    mu = np.pad(u.astype(np.float32), (0, pad), constant_values=-10.0).reshape(rows, cols)
-    mv = np.pad(v.astype(np.float32), (0, pad), constant_values=-10.0).reshape(rows, cols)
-    out = cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-    return out.reshape(-1)[:n].astype(float)
-
-
-def _disparity_residuals(X_ref: np.ndarray, T_j_ref: np.ndarray, view: DepthView, camera: StereoCamera,
-                         cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray]:
-    """For reference-frame points (N,3) on their pixels' rays: the residual r = measured - predicted
-    disparity in `view` (NaN where it has none) and g = d(predicted disparity) / d(reference depth)."""
-    fb = camera.fx * camera.baseline
-    Xj = transform_points(T_j_ref, X_ref)
-    Xe = transform_points(T_j_ref, X_ref * (1.0 + _DZ_REL))       # the same ray, a little deeper
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z, ze = Xj[:, 2], Xe[:, 2]
-        front = (z > cfg.min_depth_m) & (ze > cfg.min_depth_m)
-        u = (camera.fx * Xj[:, 0] / z + camera.cx).astype(np.float32)
-        v = (camera.fy * Xj[:, 1] / z + camera.cy).astype(np.float32)
-        u[~front] = -10.0
-        meas = _sample_bilinear(view.disparity, u, v)
-        r = meas - fb / z
-        g = (fb / ze - fb / z) / (X_ref[:, 2] * _DZ_REL)
-    r[~front] = np.nan
-    return r, g
-
-
 def fused_keyframe_cloud(ref: DepthView, neighbours: list[DepthView], camera: StereoCamera,
                          cfg: MappingConfig) -> DenseCloud:
     """The cloud of keyframe `ref` (its frame) with each pixel's depth fused over the neighbouring
@@ -250,12 +219,9 @@ def fused_keyframe_cloud(ref: DepthView, neighbours: list[DepthView], camera: St
     X = back_project(camera.K, uv, z)
     g_ref = -fb / (z * z)
     S, num = g_ref * g_ref, np.zeros(len(z))
-    for view in neighbours:
-        r, g = _disparity_residuals(X, inv_T(view.T_w_c) @ ref.T_w_c, view, camera, cfg)
-        with np.errstate(invalid="ignore"):
-            agree = np.abs(r) <= cfg.fusion_max_disparity_diff_px
-        S[agree] += g[agree] ** 2
-        num[agree] += g[agree] * r[agree]
+    for view in neighbours:        # S += g^2, num += g r where the view agrees (mapping.fusion_kernels)
+        add_agreeing_view(X, inv_T(view.T_w_c) @ ref.T_w_c, view.disparity, camera.fx, camera.fy, camera.cx,
+                          camera.cy, fb, cfg.min_depth_m, _DZ_REL, cfg.fusion_max_disparity_diff_px, S, num)
     z_f = z + num / S
     ok = (z_f >= cfg.min_depth_m) & (z_f <= cfg.max_depth_m)
     if cfg.max_depth_std_m is not None:

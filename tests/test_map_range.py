@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from frontend.geometry import make_T
 from frontend.types import StereoCamera
@@ -72,12 +73,51 @@ def test_fusion_averages_the_disparity_noise_of_the_agreeing_views():
     assert np.std(fused) < 0.5 * np.std(single) and abs(np.mean(fused)) < 0.01   # 9 views: 1/3 expected
 
 
-def test_fusion_of_more_pixels_than_a_remap_map_holds():
-    Z = 8.0                                                    # stride 1: 36000 pixels, over 32767
+def test_fusion_of_every_pixel_at_stride_one():
+    Z = 8.0                                                    # stride 1: 36000 pixels
     ref = _plane_view(Z, 0.0)
     c = fused_keyframe_cloud(ref, [_plane_view(Z, 0.5)], CAM, _cfg(pixel_stride=1, max_depth_std_m=None))
     assert len(c.points_c) > 30000
     np.testing.assert_allclose(c.points_c[:, 2], Z, atol=1e-3)
+
+
+def test_the_compiled_view_loop_adds_what_the_formulas_give():
+    from mapping.fusion_kernels import add_agreeing_view
+
+    rng = np.random.default_rng(3)
+    T = make_T(Rotation.from_rotvec([0.02, -0.05, 0.01]).as_matrix(), [0.3, -0.05, 0.4])
+    vv, uu = np.mgrid[0:CAM.height, 0:CAM.width]
+    disp = (3.0 + 0.02 * uu + 0.01 * vv + 0.5 * np.sin(uu / 7.0)).astype(np.float32)
+    disp[40:60, 100:130] = np.nan                              # no disparity there
+    # half the points on the view's surface (slightly off it), half anywhere
+    pu, pv = rng.uniform(0, CAM.width - 1, 2500), rng.uniform(0, CAM.height - 1, 2500)
+    pz = FB / (3.0 + 0.02 * pu + 0.01 * pv + 0.5 * np.sin(pu / 7.0)) * rng.uniform(0.97, 1.03, 2500)
+    on = np.stack([(pu - CAM.cx) / CAM.fx * pz, (pv - CAM.cy) / CAM.fy * pz, pz], axis=1)
+    on = (on - T[:3, 3]) @ T[:3, :3]                            # into the reference frame
+    anywhere = np.stack([rng.uniform(-4, 4, 2500), rng.uniform(-2, 2, 2500), rng.uniform(0.5, 20, 2500)], axis=1)
+    X = np.concatenate([on, anywhere])
+    n = len(X)
+    S0, num0 = rng.uniform(0.1, 1.0, n), rng.uniform(-1, 1, n)
+    S, num = S0.copy(), num0.copy()
+    dz, max_diff = 1e-3, 1.0
+    add_agreeing_view(X, T, disp, CAM.fx, CAM.fy, CAM.cx, CAM.cy, FB, 0.3, dz, max_diff, S, num)
+
+    Xj, Xe = X @ T[:3, :3].T + T[:3, 3], (X * (1 + dz)) @ T[:3, :3].T + T[:3, 3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = (CAM.fx * Xj[:, 0] / Xj[:, 2] + CAM.cx).astype(np.float32).astype(float)
+        v = (CAM.fy * Xj[:, 1] / Xj[:, 2] + CAM.cy).astype(np.float32).astype(float)
+        inside = (Xj[:, 2] > 0.3) & (Xe[:, 2] > 0.3) & (u >= 0) & (v >= 0) & (u < CAM.width - 1) & (v < CAM.height - 1)
+        u0, v0 = np.floor(np.where(inside, u, 0)).astype(int), np.floor(np.where(inside, v, 0)).astype(int)
+        a, b = np.where(inside, u, 0) - u0, np.where(inside, v, 0) - v0
+        meas = ((1 - b) * ((1 - a) * disp[v0, u0] + a * disp[v0, u0 + 1])
+                + b * ((1 - a) * disp[v0 + 1, u0] + a * disp[v0 + 1, u0 + 1]))
+        r = meas - FB / Xj[:, 2]
+        g = (FB / Xe[:, 2] - FB / Xj[:, 2]) / (X[:, 2] * dz)
+        agree = inside & (np.abs(r) <= max_diff)
+    assert 0.2 * n < agree.sum() < 0.9 * n                      # some agree, some do not
+    np.testing.assert_array_equal(S == S0, ~agree)              # only the agreeing points change
+    np.testing.assert_allclose(S[agree], S0[agree] + g[agree] ** 2, rtol=1e-9)
+    np.testing.assert_allclose(num[agree], num0[agree] + g[agree] * r[agree], rtol=1e-7, atol=1e-12)
 
 
 def test_a_view_that_sees_something_else_does_not_pull_the_depth():
