@@ -95,7 +95,7 @@ class _Linearization:
 
     def __init__(self, p: BAArrays, T: np.ndarray, P: np.ndarray, cam: StereoCamera, huber_k: float) -> None:
         _, self.A_pf, self.b_pf = _pose_factors(p, T, True)
-        (_, self.A_pose, self.A_lm, self.b, self.Hll, self.gl, self.W, Hpp, gp) = kernels.linearize(
+        (self.A_pose, self.A_lm, self.b, self.Hll, self.gl, self.W, Hpp, gp) = kernels.linearize(
             T, P, p.kf, p.lm, p.meas, p.sigma, cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline, huber_k, len(P))
         self.Hpp = self.A_pf.T @ self.A_pf
         self.gp = self.A_pf.T @ self.b_pf + gp.reshape(-1)

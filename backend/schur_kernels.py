@@ -72,20 +72,17 @@ def observation_error(T, P, kf, lm, meas, sigma, fx, fy, cx, cy, baseline, huber
 def linearize(T, P, kf, lm, meas, sigma, fx, fy, cx, cy, baseline, huber_k, n_landmarks):
     """Each row's whitened, Huber-reweighted blocks A_pose (M,3,6), A_lm (M,3,3), b (M,3) and the
     undamped normal equations' blocks they make: H_ll (N,3,3), g_l (N,3), W = A_lm^T A_pose
-    (M,3,6), and the poses' diagonal blocks H_pp (K,6,6) and gradients g_p (K,6); with the total
-    error."""
+    (M,3,6), and the poses' diagonal blocks H_pp (K,6,6) and gradients g_p (K,6)."""
     M, K = len(kf), len(T)
     A_pose, A_lm, b = np.zeros((M, 3, 6)), np.zeros((M, 3, 3)), np.empty((M, 3))
     Hll, gl = np.zeros((n_landmarks, 3, 3)), np.zeros((n_landmarks, 3))
     W = np.empty((M, 3, 6))
     Hpp, gp = np.zeros((K, 6, 6)), np.zeros((K, 6))
     pc, e, w = np.empty(3), np.empty(3), np.empty(3)
-    total = 0.0
     for m in range(M):
         _camera_point(T, P, kf, lm, m, pc)
         front, mono = _whitened(pc, meas, sigma, m, fx, fy, cx, cy, baseline, e)
         d = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-        total += _huber(d, huber_k)
         sw = 1.0 if d <= huber_k else math.sqrt(huber_k / max(d, 1e-300))
         for i in range(3):
             b[m, i] = -sw * e[i]
@@ -126,7 +123,7 @@ def linearize(T, P, kf, lm, meas, sigma, fx, fy, cx, cy, baseline, huber_k, n_la
             for i in range(H.shape[1]):
                 for j in range(i):
                     H[n, i, j] = H[n, j, i]
-    return total, A_pose, A_lm, b, Hll, gl, W, Hpp, gp
+    return A_pose, A_lm, b, Hll, gl, W, Hpp, gp
 
 
 @_jit
@@ -241,7 +238,7 @@ def load() -> None:
     idx = np.zeros(1, np.intp)
     meas, sigma = np.array([[1.0, 0.5, 1.0]]), np.ones((1, 3))
     observation_error(T, P, idx, idx, meas, sigma, 1.0, 1.0, 0.0, 0.0, 0.1, 0.5)
-    _, A_pose, A_lm, b, Hll, gl, W, Hpp, gp = linearize(T, P, idx, idx, meas, sigma, 1.0, 1.0, 0.0, 0.0, 0.1, 0.5, 1)
+    A_pose, A_lm, b, Hll, gl, W, Hpp, gp = linearize(T, P, idx, idx, meas, sigma, 1.0, 1.0, 0.0, 0.0, 0.1, 0.5, 1)
     _, Lf, Y, z = reduce_landmarks(Hll, gl, W, idx, idx, 1.0, np.eye(6), np.zeros(6))
     back_substitute(Lf, Y, z, idx, idx, np.zeros(6))
     linear_error(A_pose, A_lm, b, idx, idx, np.zeros(6), np.zeros((1, 3)))
