@@ -23,7 +23,6 @@ def add_agreeing_view(X, T, disparity, fx, fy, cx, cy, fb, min_depth, dz_rel, ma
     reference depth (a relative step `dz_rel` along the ray). Points not beyond `min_depth` in
     the view are left out."""
     e = 1.0 + dz_rel
-    h, w = disparity.shape
     for i in range(X.shape[0]):
         x, y, z0 = X[i, 0], X[i, 1], X[i, 2]
         z = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z0 + T[2, 3]
@@ -33,10 +32,8 @@ def add_agreeing_view(X, T, disparity, fx, fy, cx, cy, fb, min_depth, dz_rel, ma
         iz = 1.0 / z
         u = np.float32(fx * (T[0, 0] * x + T[0, 1] * y + T[0, 2] * z0 + T[0, 3]) * iz + cx)
         v = np.float32(fy * (T[1, 0] * x + T[1, 1] * y + T[1, 2] * z0 + T[1, 3]) * iz + cy)
-        if not (u >= 0.0 and v >= 0.0 and u < w - 1 and v < h - 1):
-            continue
         r = bilinear(disparity, np.float64(u), np.float64(v)) - fb * iz
-        if not abs(r) <= max_diff:                  # (also NaN: no disparity there)
+        if not abs(r) <= max_diff:                  # (also NaN: no disparity there, or outside the view)
             continue
         g = fb * (1.0 / ze - iz) / (z0 * dz_rel)
         S[i] += g * g
