@@ -32,8 +32,9 @@ class RunTimings:
     total_s: float
     fps: float                                # tracked frames per second of the whole run
     local_ba_first_last: LocalBAFirstLast | None = None
-    # from the run's start (the sequence's opening) to the fused map (the startup, tracking, local BA, loops, the final
-    # optimisation, map fusion): what a user without ground truth waits for; the rest is evaluation
+    # from the run's start (the sequence's opening) to the fused map (the startup, tracking, local
+    # BA, loops, the final optimisation, map fusion): what a user without ground truth waits for;
+    # the rest is evaluation
     slam_s: float | None = None
     slam_fps: float | None = None
     # the same span as a peer's frames/s (ORB-SLAM3's tracking loop): from the first frame read

@@ -89,8 +89,9 @@ class RunState:
     timings: dict[str, list[float]] = field(default_factory=dict)
     loops: list[dict[str, Any]] = field(default_factory=list)
     tracking_rss_mb: float = 0.0            # memory of both processes while tracking (concurrent runs)
-    # time.monotonic() at the run's start (the sequence's opening), when Tracking had read its first frame, and when the last
-    # frame had been through every stage (LocalMapping, LoopClosing, MapFusion's insertion); None in a replay
+    # time.monotonic() at the run's start (the sequence's opening), when Tracking had read its first
+    # frame, and when the last frame had been through every stage (LocalMapping, LoopClosing,
+    # MapFusion's insertion); None in a replay
     started_at: float | None = None
     first_read_at: float | None = None
     last_done_at: float | None = None
