@@ -365,6 +365,9 @@ class TrackingProcess:
             self._proc.terminate()
         self._proc.join(timeout=10)
         for q in (self._q, self._requests, self._replies, self._sequences):
+            # what the child did not read stays unsent: else this process's exit waits for ever on
+            # a queue's thread blocked on a full pipe (a refused --out after a long bag's hand-over)
+            q.cancel_join_thread()
             q.close()
 
     def stop(self) -> None:

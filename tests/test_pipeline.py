@@ -306,6 +306,33 @@ def test_the_tracking_process_ends_when_the_run_is_killed_mid_message(tiny_bag, 
         tiny_bag, tmp_path, "    os.write(tp._requests._writer.fileno(), struct.pack('!i', 1 << 20) + bytes(1000))\n")
 
 
+def test_a_run_refused_after_a_long_hand_over_exits(tiny_bag, tmp_path):
+    """Input refused after the sequence was handed over (an earlier run in --out), while the
+    tracking process still loads: the run's process exits, although what it handed over (a long
+    bag's index, here 8 MB) is more than the pipe holds and nobody will read the rest."""
+    script = tmp_path / "refused.py"
+    script.write_text(
+        "import sys\n"
+        "import numpy as np\n"
+        "from forestslam.config import load_config\n"
+        "from forestslam.paths import config_path\n"
+        "from forestslam.datasets.sequence import open_sequence\n"
+        "from forestslam.tracking_process import TrackingProcess\n"
+        "if __name__ == '__main__':\n"
+        "    cfg = load_config(config_path('synthetic.yaml'), ['features.name=orb+bf'])\n"
+        "    bag = sys.argv[1]\n"
+        "    with TrackingProcess(cfg, bag, open_sequence(bag, cfg.dataset).calibration) as tp:\n"
+        "        tp.hand_over(np.zeros(8 * 2**20, np.uint8))\n"
+        "        raise SystemExit(2)\n")
+    log_file = tmp_path / "refused.log"
+    with open(log_file, "w") as log:
+        try:
+            res = subprocess.run([sys.executable, str(script), str(tiny_bag)], stdout=log, stderr=log, timeout=120)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the refused run did not exit within 120 s")
+    assert res.returncode == 2, log_file.read_text()
+
+
 def test_local_ba_is_written_per_keyframe(run):
     out, metrics = run
     lines = (out / "local_ba.csv").read_text().splitlines()
