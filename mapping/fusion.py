@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
 from frontend.geometry import transform_points
@@ -203,6 +204,24 @@ def finish_map(acc: VoxelAccumulator, cfg: MappingConfig, camera_positions: np.n
     return pcd
 
 
+def neighbour_spread(points: np.ndarray, k: int, camera_positions: np.ndarray | None = None) -> np.ndarray:
+    """(N,) each point's mean distance to its `k` nearest other points (N > k), divided by its
+    range to the nearest of `camera_positions` when given."""
+    P = np.ascontiguousarray(points, np.float64)
+    # pykdtree (every core, without the GIL, so the odometry map's thread leaves the final BA
+    # running): Open3D's and SciPy's distances to the last bit, about a fifth faster than Open3D's
+    tree = KDTree(P)
+    cams = None if camera_positions is None or len(camera_positions) == 0 else \
+        cKDTree(np.asarray(camera_positions, float).reshape(-1, 3))
+    spread = np.empty(len(P))
+    for a in range(0, len(P), _KNN_CHUNK):              # bounded memory: k distances a point
+        chunk = P[a:a + _KNN_CHUNK]
+        spread[a:a + len(chunk)] = tree.query(chunk, k=k + 1)[0][:, 1:].mean(axis=1)   # the point itself first
+        if cams is not None:
+            spread[a:a + len(chunk)] /= np.maximum(cams.query(chunk, workers=-1)[0], _MIN_RANGE_M)
+    return spread
+
+
 def inlier_indices(points: np.ndarray, cfg: MappingConfig,
                    camera_positions: np.ndarray | None = None) -> np.ndarray | None:
     """Indices of the points that survive `cfg.outlier_removal` (None: keep all).
@@ -216,22 +235,9 @@ def inlier_indices(points: np.ndarray, cfg: MappingConfig,
     if cfg.outlier_removal == "none" or n == 0:
         return None
     if cfg.outlier_removal == "statistical":
-        k = cfg.statistical_nb_neighbors
-        if n <= k:
+        if n <= cfg.statistical_nb_neighbors:
             return None
-        P = np.ascontiguousarray(points, np.float64)
-        # Open3D's k-NN (nanoflann, every core): the same distances as SciPy's cKDTree, a quarter faster
-        nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(P))
-        nns.knn_index()
-        cams = None if camera_positions is None or len(camera_positions) == 0 else \
-            cKDTree(np.asarray(camera_positions, float).reshape(-1, 3))
-        spread = np.empty(n)
-        for a in range(0, n, _KNN_CHUNK):                   # bounded memory: k distances a point
-            chunk = P[a:a + _KNN_CHUNK]
-            _, d2 = nns.knn_search(o3d.core.Tensor(chunk), k + 1)      # squared, the point itself first
-            spread[a:a + len(chunk)] = np.sqrt(d2.numpy())[:, 1:].mean(axis=1)
-            if cams is not None:
-                spread[a:a + len(chunk)] /= np.maximum(cams.query(chunk, workers=-1)[0], _MIN_RANGE_M)
+        spread = neighbour_spread(points, cfg.statistical_nb_neighbors, camera_positions)
         keep = spread <= spread.mean() + cfg.statistical_std_ratio * spread.std()
         return np.flatnonzero(keep).astype(np.int64)
     if cfg.outlier_removal == "radius":

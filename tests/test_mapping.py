@@ -687,3 +687,27 @@ def test_statistical_outlier_removal_keeps_far_sparse_surfaces_and_drops_isolate
     assert plain[:len(near)].all() and not plain[-5:].any()
     assert plain[is_far].mean() < 0.8
     assert inlier_indices(P, MappingConfig(outlier_removal="none"), None) is None
+
+
+def test_statistical_outlier_removal_is_its_rule_on_exact_neighbour_distances(monkeypatch):
+    """The spread (mean distance to the 20 nearest other points over the range to the nearest
+    camera) is SciPy's exact k-NN's to the last bit, in chunks of any size, and inlier_indices
+    keeps exactly the points within two standard deviations of its mean."""
+    from scipy.spatial import cKDTree
+
+    import mapping.fusion as fusion
+
+    rng = np.random.default_rng(3)
+    surface = np.column_stack([rng.uniform(-2, 2, 3000), rng.uniform(-2, 2, 3000), rng.normal(5, 0.02, 3000)])
+    P = np.vstack([surface, rng.uniform(-3, 3, (60, 3)) + [0, 0, 5]])
+    cameras = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.5]])
+    d, _ = cKDTree(P).query(P, 21)
+    plain = d[:, 1:].mean(axis=1)
+    spread = plain / np.maximum(cKDTree(cameras).query(P)[0], fusion._MIN_RANGE_M)
+    expected = np.flatnonzero(spread <= spread.mean() + 2.0 * spread.std())
+    assert 3000 < len(expected) < len(P)
+    for chunk in (fusion._KNN_CHUNK, 1000):
+        monkeypatch.setattr(fusion, "_KNN_CHUNK", chunk)
+        np.testing.assert_array_equal(fusion.neighbour_spread(P, 20, cameras), spread)
+        np.testing.assert_array_equal(fusion.neighbour_spread(P, 20), plain)
+        np.testing.assert_array_equal(fusion.inlier_indices(P, MappingConfig(), cameras), expected)
