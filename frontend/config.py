@@ -62,7 +62,9 @@ class OdometryConfig(_Strict):
     mode: Literal["keyframe", "frame_interval"] = "keyframe"   # frame_interval: frame-to-frame, each a keyframe
     # between keyframes: "flow" (LK of the keyframe's keypoints, a few ms) or "match" (learned features every frame)
     between_keyframes: Literal["flow", "match"] = "flow"
-    flow_window_px: int = Field(21, ge=5)    # pyramidal LK window between consecutive frames (odd)
+    # pyramidal LK window between consecutive frames (px); None: the front end's (orb+bf 24, a width
+    # OpenCV's LK vectorises whole: 0.8x the flow time of 21, its ATE held; the learned ones 21: docs)
+    flow_window_px: int | None = Field(None, ge=5)
     flow_levels: int = Field(3, ge=0)        # pyramid levels above the full image
     # track back too (half the flow's time); None: the front end's choice, off for orb+bf (no gain
     # over ten sequences), on for the learned ones (without it -9 to +15 % SLAM ATE: docs)

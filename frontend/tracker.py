@@ -225,6 +225,8 @@ class Tracker(FrameSkipper):
         self.cfg = odo_cfg
         fb = odo_cfg.flow_fb_check
         self.flow_fb_check = bool(getattr(features_frontend, "flow_fb_check", True) if fb is None else fb)
+        w = odo_cfg.flow_window_px
+        self.flow_window_px = int(getattr(features_frontend, "flow_window_px", 21) if w is None else w)
         self.stereo = StereoMatcher(stereo_cfg, camera)
         self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
         self._kf: Keyframe | None = None
@@ -308,7 +310,7 @@ class Tracker(FrameSkipper):
         kf, fl, c = self._kf, self._flow, self.cfg
         grey = _grey(frame.left)
         normalised = photometric_normalised(grey)      # this frame's, and the next flow frame's previous one
-        uv, ok = flow_track(fl.normalised, normalised, fl.uv, c.flow_window_px, c.flow_levels,
+        uv, ok = flow_track(fl.normalised, normalised, fl.uv, self.flow_window_px, c.flow_levels,
                             c.flow_fb_max_px if self.flow_fb_check else None, normalised=True)
         idx, uv = fl.idx[ok], uv[ok]
         if c.refine_tracks and len(idx) and self._kf_grey is not None:

@@ -40,6 +40,7 @@ class CountingFrontend:
         self.fe = create_frontend(FeaturesConfig(name="orb+bf", max_keypoints=max_keypoints))
         self.descriptor_kind = self.fe.descriptor_kind
         self.flow_fb_check = self.fe.flow_fb_check
+        self.flow_window_px = self.fe.flow_window_px
         self.n_extract = 0
         self.n_pair = 0
 
@@ -146,6 +147,30 @@ def test_frame_results_and_keyframes_are_consistent(sequence, gate_px, between):
         elif measured:
             assert {"match", "pnp"} <= set(r.timings_ms)
         np.testing.assert_allclose(kf_pose[r.ref_kf_id] @ r.T_kf_c, r.T_w_c, atol=1e-9)
+
+
+def test_the_flow_window_is_the_front_ends_unless_set(sequence, monkeypatch):
+    """odometry.flow_window_px None: orb+bf's flow window is 24 px (whole 8-pixel SIMD rows in
+    OpenCV's Lucas-Kanade), a learned front end's 21; set, it wins and reaches the flow."""
+    from frontend.features.lightglue import AlikedLightGlue
+
+    assert AlikedLightGlue.flow_window_px == 21 and CountingFrontend().fe.flow_window_px == 24
+    assert Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig()).flow_window_px == 24
+    assert Tracker(object(), CAM, StereoConfig(), OdometryConfig()).flow_window_px == 21
+    frames, gt = sequence
+    tr = Tracker(CountingFrontend(), CAM, StereoConfig(), OdometryConfig(flow_window_px=21))
+    assert tr.flow_window_px == 21
+    seen = []
+
+    def spy(*a, **k):
+        seen.append(a[3])
+        return flow_track(*a, **k)
+
+    monkeypatch.setattr("frontend.tracker.flow_track", spy)
+    results = _run(tr, frames)
+    assert seen and set(seen) == {21}
+    assert [r.status for r in results] == ["init"] + ["ok"] * (N - 1)
+    assert max(pose_error(g, r.T_w_c)[0] for g, r in zip(gt, results)) < 0.06
 
 
 def test_a_black_frame_is_flagged_and_bridged_not_chained(sequence):
@@ -540,7 +565,8 @@ def test_failed_anchored_remeasurements_end_their_tracks_when_asked(monkeypatch)
     assert kept_with_depth["keep"] >= 50
 
 
-def test_flow_follows_a_known_shift_and_drops_tracks_that_do_not_come_back():
+@pytest.mark.parametrize("window", [21, 24])
+def test_flow_follows_a_known_shift_and_drops_tracks_that_do_not_come_back(window):
     """A smooth random texture shifted by (3.4, -1.7) px: flow finds the shift to a few hundredths
     of a pixel; a point whose neighbourhood is replaced by other texture in the second image, or
     that leaves it, is dropped by the forward-backward check or the border test."""
@@ -552,12 +578,12 @@ def test_flow_follows_a_known_shift_and_drops_tracks_that_do_not_come_back():
     b = cv2.warpAffine(big, M, (340, 260), flags=cv2.INTER_CUBIC)[30:230, 20:320].astype(np.uint8)
     b[90:130, 140:180] = rng.integers(0, 255, (40, 40), dtype=np.uint8)    # a "leaf" moved in
     uv = np.array([[60.0, 50.0], [200.0, 150.0], [100.0, 160.0], [157.0, 112.0], [298.5, 100.0]])
-    q, ok = flow_track(a, b, uv, 21, 3, 1.0)
+    q, ok = flow_track(a, b, uv, window, 3, 1.0)
     assert ok[:3].all() and not ok[3] and not ok[4]
     np.testing.assert_allclose(q[:3] - uv[:3], [[3.4, -1.7]] * 3, atol=0.05)
-    q0, ok0 = flow_track(a, b, np.zeros((0, 2)), 21, 3, 1.0)
+    q0, ok0 = flow_track(a, b, np.zeros((0, 2)), window, 3, 1.0)
     assert q0.shape == (0, 2) and ok0.shape == (0,)
-    qf, okf = flow_track(a, b, uv, 21, 3, None)         # forward only: the same tracks, the border test alone
+    qf, okf = flow_track(a, b, uv, window, 3, None)     # forward only: the same tracks, the border test alone
     assert okf[:3].all() and not okf[4]
     np.testing.assert_array_equal(qf[:3], q[:3])
 
@@ -597,7 +623,8 @@ def test_track_refinement_ignores_an_exposure_change():
     assert np.mean(np.linalg.norm(raw[0] - raw[1], axis=1) > 0.05) > 0.5
 
 
-def test_flow_survives_an_exposure_jump():
+@pytest.mark.parametrize("window", [21, 24])
+def test_flow_survives_an_exposure_jump(window):
     """Flow from an image to the next one shifted by (3.4, -1.7) px and 1.5 x brighter + 20: the
     tracks are kept and find the shift to 0.1 px (OpenCV's Lucas-Kanade alone loses or misplaces many)."""
     rng = np.random.default_rng(0)
@@ -608,11 +635,11 @@ def test_flow_survives_an_exposure_jump():
     b = cv2.warpAffine(big, M, (340, 260), flags=cv2.INTER_CUBIC)[30:230, 20:320]
     b = np.rint(np.clip(1.5 * b + 20.0, 0, 255)).astype(np.uint8)
     uv = np.stack(np.meshgrid(np.linspace(30, 270, 9), np.linspace(30, 170, 6)), -1).reshape(-1, 2)
-    q, ok = flow_track(a, b, uv, 21, 3, 1.0)
+    q, ok = flow_track(a, b, uv, window, 3, 1.0)
     assert ok.all()
     np.testing.assert_allclose(q - uv, np.broadcast_to([3.4, -1.7], uv.shape), atol=0.1)
     # the tracker normalises each frame once and hands both images in normalised: the same tracks
-    qn, okn = flow_track(photometric_normalised(a), photometric_normalised(b), uv, 21, 3, 1.0, normalised=True)
+    qn, okn = flow_track(photometric_normalised(a), photometric_normalised(b), uv, window, 3, 1.0, normalised=True)
     np.testing.assert_array_equal(qn, q)
     np.testing.assert_array_equal(okn, ok)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, uv.astype(np.float32).reshape(-1, 1, 2), None, winSize=(21, 21),

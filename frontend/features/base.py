@@ -106,6 +106,7 @@ class FeatureFrontend:
     uses_torch: ClassVar[bool] = True
     color: ClassVar[str] = "grey"              # the image the detector wants: "grey" | "rgb"
     flow_fb_check: ClassVar[bool] = True       # the tracker's flow checked backwards (odometry.flow_fb_check: None)
+    flow_window_px: ClassVar[int] = 21         # the tracker's flow window (odometry.flow_window_px: None)
 
     def __init__(self, name: str, conf: dict[str, Any], device: str) -> None:
         self.name = name

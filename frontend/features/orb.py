@@ -20,6 +20,7 @@ class OrbBruteForce(FeatureFrontend):
     uses_torch = False
     color = "grey"
     flow_fb_check = False      # without: SLAM ATE -15..+2.5 % over ten sequences, its tracker a fifth faster
+    flow_window_px = 24        # whole 8-pixel SIMD rows in OpenCV's LK: 0.8x 21's flow time, ATE -14..+5 % over 11 runs
     default_conf = {
         "max_keypoints": 1024,
         "scale_factor": 1.2,
