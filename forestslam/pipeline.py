@@ -26,7 +26,6 @@ import logging
 import os
 import resource
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -606,22 +605,6 @@ class FusedMaps:
     info: dict[str, Any]
 
 
-def _start_odometry_map(pool: ThreadPoolExecutor, cfg: Config, st: Stages, state: RunState) -> Future | None:
-    """The odometry-only stereo map, fused in `pool` while the final optimisation runs: its
-    keyframe poses are the front end's, final once Tracking has ended (the final BA is one
-    thread; the second core is free). None with a LiDAR map (one pass over the bag serves every
-    trajectory's) or without MapFusion."""
-    if st.map_fusion is None or st.lidar_map is not None:
-        return None
-    poses = dict(state.kf_odometry)
-
-    def fuse():
-        acc = st.map_fusion.accumulate(poses)
-        return _finish_map(cfg, acc, poses, st.map_fusion.builder.stats)
-
-    return pool.submit(fuse)
-
-
 def _finish_map(cfg: Config, acc, kf_poses: dict[int, np.ndarray], stats=None):
     """`mapping.fusion.finish_map` of `acc`, with the camera centres of these keyframe poses."""
     from mapping.fusion import finish_map
@@ -631,22 +614,20 @@ def _finish_map(cfg: Config, acc, kf_poses: dict[int, np.ndarray], stats=None):
 
 
 def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[str, dict[int, np.ndarray]],
-               cam_traj: dict[str, Trajectory], odometry_map: Future | None = None) -> FusedMaps:
+               cam_traj: dict[str, Trajectory]) -> FusedMaps:
     """The maps of the best and the odometry-only trajectories: the stereo keyframe clouds with
     each trajectory's keyframe poses, and/or every LiDAR sweep de-skewed with that trajectory
-    (one pass over the bag for both). `odometry_map`: that map, fused already (`_start_odometry_map`)."""
+    (one pass over the bag for both), one after the other in this thread: each map's outlier
+    removal searches on every core, and a thread beside the final optimisation cost more in
+    Python's lock than it overlapped (docs/experiments.md)."""
     names = [best] + (["odometry"] if best != "odometry" else [])
     fused = FusedMaps({}, {n: cam_traj[n] for n in names}, {n: kf_poses_by_name[n] for n in names},
                       {"source": "lidar" if st.map_fusion is None else
                        ("both" if st.lidar_map is not None else "stereo")})
-    if odometry_map is not None:
-        fused.maps["odometry"] = odometry_map.result()     # before MapFusion fuses the others
     accs: dict[str, Any] = {}
     stats: dict[str, Any] = {}      # each map's keyframe counts (mapping.fusion.FusionStats), for its log line
     if st.map_fusion is not None:
         for name in names:
-            if name in fused.maps:
-                continue
             accs[name] = st.map_fusion.accumulate(kf_poses_by_name[name])
             stats[name] = st.map_fusion.builder.stats
         b = st.map_fusion.builder
@@ -662,10 +643,7 @@ def _fuse_maps(cfg: Config, st: Stages, seq, best: str, kf_poses_by_name: dict[s
         if ls.scans == 0:
             log.warning("LiDAR map: no sweeps on %s over the frames of this run", cfg.dataset.lidar_topic)
     for name in names:
-        if name in fused.maps:
-            continue
         fused.maps[name] = _finish_map(cfg, accs[name], fused.keyframe_poses[name], stats.get(name))
-    fused.maps = {name: fused.maps[name] for name in names}     # best first
     return fused
 
 
@@ -802,18 +780,15 @@ def _finish(cfg: Config, st: Stages, state: RunState, inputs: RunInputs, out: Pa
     """After the last frame: the final optimisations, the trajectories and their evaluation, the
     maps, metrics and every other output."""
     T_left_rect, camera, gt = inputs.T_left_rect, inputs.camera, inputs.ground_truth
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="MapFusion") as pool:
-        t0 = time.perf_counter()
-        odometry_map = _start_odometry_map(pool, cfg, st, state)
-        cam_traj, kf_poses_by_name = _final_trajectories(st, state, inv_T(T_left_rect))
-        best = outputs.write_trajectories(out, cam_traj, inputs.sequence_path.name, cfg.features.name, cfg.mode)
-        metrics = _stage_metrics(cfg, inputs, st, state, best, out)
-        fused = None
-        if st.map_fusion is not None or st.lidar_map is not None:
-            t1 = time.perf_counter()
-            fused = _fuse_maps(cfg, st, inputs.seq, best, kf_poses_by_name, cam_traj, odometry_map)
-            # the maps' fusion after the final optimisation (the odometry map's began with it)
-            state.time("map_fusion_ms", (time.perf_counter() - t1) * 1e3)
+    t0 = time.perf_counter()
+    cam_traj, kf_poses_by_name = _final_trajectories(st, state, inv_T(T_left_rect))
+    best = outputs.write_trajectories(out, cam_traj, inputs.sequence_path.name, cfg.features.name, cfg.mode)
+    metrics = _stage_metrics(cfg, inputs, st, state, best, out)
+    fused = None
+    if st.map_fusion is not None or st.lidar_map is not None:
+        t1 = time.perf_counter()
+        fused = _fuse_maps(cfg, st, inputs.seq, best, kf_poses_by_name, cam_traj)
+        state.time("map_fusion_ms", (time.perf_counter() - t1) * 1e3)     # the maps, after the final optimisation
     slam_s = time.perf_counter() - t_start          # the SLAM result is complete: evaluation and outputs follow
     state.time("final_stage_ms", (time.perf_counter() - t0) * 1e3)
     metrics.peak_rss_slam_mb = _peak_rss_mb(state)

@@ -155,35 +155,32 @@ def test_the_run_ends_the_tracking_process_before_its_final_stages(tiny_bag, tmp
     assert events[:2] == [("stop", True), ("finish", [])]
 
 
-def test_the_odometry_map_is_fused_while_the_final_optimisation_runs(tiny_bag, tmp_path, monkeypatch):
-    """MapFusion fuses the odometry-only map in its own thread as soon as Tracking has ended (its
-    keyframe poses are final then): the final optimisation starts only once that fusion has, and
-    the SLAM map follows in the run's thread."""
+def test_both_maps_are_fused_after_the_final_optimisation_in_the_runs_thread(tiny_bag, tmp_path, monkeypatch):
+    """The final optimisation first, then the SLAM map and the odometry-only map one after the
+    other in the run's thread (each outlier removal searches on every core; a thread beside the
+    final optimisation cost more in Python's lock than it overlapped)."""
     import threading
 
     from backend import Backend
     from mapping.stage import MapFusion
 
-    started, events = threading.Event(), []
+    events = []
     accumulate, optimize = MapFusion.accumulate, Backend.optimize_global
 
     def spy_accumulate(self, poses):
         events.append(("fuse", threading.current_thread().name))
-        started.set()
         return accumulate(self, poses)
 
     def spy_optimize(self, full_ba=None):
         if full_ba is None:                                      # the final one
-            events.append(("final optimisation, the odometry map begun", started.wait(timeout=60)))
+            events.append(("final optimisation", threading.current_thread().name))
         return optimize(self, full_ba)
 
     monkeypatch.setattr(MapFusion, "accumulate", spy_accumulate)
     monkeypatch.setattr(Backend, "optimize_global", spy_optimize)
     cfg = load_config(config_path("synthetic.yaml"), ["features.name=orb+bf", "features.max_keypoints=800"])
     m = run_sequence(cfg, tiny_bag, tmp_path / "out", progress=False)
-    fused = [name for what, name in events if what == "fuse"]
-    assert ("final optimisation, the odometry map begun", True) in events
-    assert len(fused) == 2 and fused[0].startswith("MapFusion") and fused[1] == "MainThread"
+    assert events == [("final optimisation", "MainThread"), ("fuse", "MainThread"), ("fuse", "MainThread")]
     assert (tmp_path / "out" / "map.ply").is_file() and (tmp_path / "out" / "map_odometry.ply").is_file()
     assert m["map"]["slam_points"] > 0 and m["map"]["odometry_points"] > 0
 
