@@ -46,16 +46,22 @@ def main() -> int:
     from frontend.stereo import grey_image
     from frontend.tracker import flow_track
 
+    from forestslam.errors import user_error_types
+
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
-    cfg = load_config(args.config)
-    seq = open_sequence(args.bag, cfg.dataset, calibration=find_calibration(cfg, args.bag, None))
     frames = []
-    for i, f in enumerate(seq):
-        if i >= args.skip:
-            frames.append(photometric_normalised(grey_image(seq.calibration.rectify(f).left)))
-        if len(frames) == args.frames:
-            break
+    try:
+        cfg = load_config(args.config)
+        seq = open_sequence(args.bag, cfg.dataset, calibration=find_calibration(cfg, args.bag, None))
+        for i, f in enumerate(seq):
+            if i >= args.skip:
+                frames.append(photometric_normalised(grey_image(seq.calibration.rectify(f).left)))
+            if len(frames) == args.frames:
+                break
+    except user_error_types() as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if len(frames) < 2:
         print(f"{args.bag}: fewer than 2 frames after --skip {args.skip}", file=sys.stderr)
         return 2
