@@ -208,8 +208,8 @@ def neighbour_spread(points: np.ndarray, k: int, camera_positions: np.ndarray | 
     """(N,) each point's mean distance to its `k` nearest other points (N > k), divided by its
     range to the nearest of `camera_positions` when given."""
     P = np.ascontiguousarray(points, np.float64)
-    # pykdtree (every core, without the GIL, so the odometry map's thread leaves the final BA
-    # running): Open3D's and SciPy's distances to the last bit, about a fifth faster than Open3D's
+    # pykdtree (every core, without the GIL): Open3D's and SciPy's distances to the last bit,
+    # about a fifth faster than Open3D's
     tree = KDTree(P)
     cams = None if camera_positions is None or len(camera_positions) == 0 else \
         cKDTree(np.asarray(camera_positions, float).reshape(-1, 3))
