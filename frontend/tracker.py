@@ -45,6 +45,7 @@ import numpy as np
 
 from frontend.anchored import disparity_planes, photometric_normalised, plane_affines, track_patches, track_warped
 from frontend.config import OdometryConfig, StereoConfig
+from frontend.features.base import FeatureFrontend
 from frontend.geometry import back_project, fundamental_from_pose, inv_T, make_T, rotation_angle_deg
 from frontend.pnp import reprojection_errors, solve_pnp
 from frontend.sharpness import estimate_blur
@@ -223,10 +224,12 @@ class Tracker(FrameSkipper):
         self.K = camera.K
         self.stereo_cfg = stereo_cfg
         self.cfg = odo_cfg
-        fb = odo_cfg.flow_fb_check
-        self.flow_fb_check = bool(getattr(features_frontend, "flow_fb_check", True) if fb is None else fb)
-        w = odo_cfg.flow_window_px
-        self.flow_window_px = int(getattr(features_frontend, "flow_window_px", 21) if w is None else w)
+        # None: the front end's choice (a front end without one gets FeatureFrontend's)
+        fb, w = odo_cfg.flow_fb_check, odo_cfg.flow_window_px
+        self.flow_fb_check = bool(getattr(features_frontend, "flow_fb_check", FeatureFrontend.flow_fb_check)
+                                  if fb is None else fb)
+        self.flow_window_px = int(getattr(features_frontend, "flow_window_px", FeatureFrontend.flow_window_px)
+                                  if w is None else w)
         self.stereo = StereoMatcher(stereo_cfg, camera)
         self.T_w_c0 = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
         self._kf: Keyframe | None = None
